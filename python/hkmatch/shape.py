@@ -1,0 +1,422 @@
+"""Shapes: loading, validation, area normalisation and the cached Laplace spectrum."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import tempfile
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Union
+
+import numpy as np
+import scipy.linalg
+import scipy.sparse as sp
+import scipy.sparse.csgraph as csgraph
+import scipy.sparse.linalg as spla
+
+from .laplacian import cotangent_laplacian, face_areas, mass_matrix
+
+__all__ = ["InputError", "Shape", "ShapeWarning", "Spectrum", "as_shape"]
+
+#: bump when the spectrum computation changes, so stale cache files are not reused
+_CACHE_VERSION = "1"
+#: below this many vertices the generalised eigenproblem is solved densely
+_DENSE_LIMIT = 1200
+_SUFFIXES = {".off", ".ply", ".obj", ".stl"}
+
+
+class InputError(ValueError):
+    """Bad user input: a mesh, an array or an option that cannot be used."""
+
+
+class ShapeWarning(UserWarning):
+    """A mesh is usable but has a defect that changes the result (documented behaviour)."""
+
+
+@dataclass(frozen=True)
+class Spectrum:
+    """The ``k`` smallest eigenpairs of ``L φ = λ M φ`` on the area-normalised shape.
+
+    Attributes
+    ----------
+    evals : (k,) float64
+        Eigenvalues, ascending, clipped at 0.
+    evecs : (n, k) float64
+        M-orthonormal eigenvectors (rows of unreferenced vertices are zero).
+    n_zero : int
+        Number of (numerically) zero eigenvalues: one per connected component.
+    """
+
+    evals: np.ndarray
+    evecs: np.ndarray
+    n_zero: int
+
+    @property
+    def k(self) -> int:
+        """Number of eigenpairs."""
+        return int(self.evals.shape[0])
+
+    @property
+    def first_nonzero(self) -> float:
+        """The smallest non-zero eigenvalue (``λ_1`` of a connected shape)."""
+        if self.n_zero >= self.k:
+            raise InputError("the spectrum has no non-zero eigenvalue: increase `k`")
+        return float(self.evals[self.n_zero])
+
+
+def _check_arrays(V: Any, F: Any, name: str) -> tuple[np.ndarray, np.ndarray]:
+    V = np.asarray(V)
+    F = np.asarray(F)
+    if V.ndim != 2 or V.shape[1] != 3:
+        raise InputError(f"{name}: `V` must have shape (n, 3), got {V.shape}")
+    if F.ndim != 2 or F.shape[1] != 3:
+        raise InputError(
+            f"{name}: `F` must have shape (m, 3) (triangles only), got {F.shape}"
+        )
+    if V.shape[0] == 0 or F.shape[0] == 0:
+        raise InputError(
+            f"{name}: the mesh is empty ({V.shape[0]} vertices, {F.shape[0]} faces)"
+        )
+    if not np.issubdtype(V.dtype, np.number) or np.iscomplexobj(V):
+        raise InputError(f"{name}: `V` must be real numbers, got dtype {V.dtype}")
+    V = np.ascontiguousarray(V, dtype=np.float64)
+    if not np.all(np.isfinite(V)):
+        bad = int(np.flatnonzero(~np.all(np.isfinite(V), axis=1))[0])
+        raise InputError(f"{name}: `V` has non-finite coordinates (first at vertex {bad})")
+    if not np.issubdtype(F.dtype, np.integer):
+        if np.issubdtype(F.dtype, np.floating) and np.all(np.isfinite(F)) and np.all(F == np.round(F)):
+            F = F.astype(np.int64)
+        else:
+            raise InputError(f"{name}: `F` must hold integer vertex ids, got dtype {F.dtype}")
+    F = np.ascontiguousarray(F, dtype=np.int64)
+    lo, hi = int(F.min()), int(F.max())
+    if lo < 0:
+        raise InputError(f"{name}: `F` has a negative vertex id ({lo})")
+    if hi >= V.shape[0]:
+        raise InputError(
+            f"{name}: `F` refers to vertex {hi} but there are only {V.shape[0]} vertices"
+        )
+    return V, F
+
+
+class Shape:
+    """A triangle mesh with its Laplace–Beltrami spectrum, computed once and cached.
+
+    Parameters
+    ----------
+    V : (n, 3) float64
+        Vertex positions.
+    F : (m, 3) int64
+        Triangles (0-based vertex ids).
+    name : str, optional
+        A label used in messages and reports.
+    cache_dir : str or Path, optional
+        Where spectra are cached on disk (default: the ``HKMATCH_CACHE``
+        environment variable; no disk cache when unset).
+
+    Notes
+    -----
+    All spectral quantities refer to the shape scaled to total surface area 1,
+    so that time scales agree between shapes of different size.  Vertices that
+    no triangle references get zero rows in the eigenvectors; several connected
+    components are allowed (heat does not cross them).  Both cases warn with
+    :class:`ShapeWarning`.
+    """
+
+    def __init__(
+        self,
+        V: Any,
+        F: Any,
+        *,
+        name: str | None = None,
+        cache_dir: str | os.PathLike[str] | None = None,
+    ) -> None:
+        label = name or "shape"
+        self.V, self.F = _check_arrays(V, F, label)
+        self.name = name
+        self.path: Path | None = None
+        self.cache_dir = cache_dir
+        self._spectra: dict[int, Spectrum] = {}
+        self._derived: dict[str, Any] = {}
+        areas = face_areas(self.V, self.F)
+        self.area = float(areas.sum())
+        if not self.area > 0:
+            raise InputError(f"{label}: the mesh has zero total area")
+        referenced = np.zeros(self.n_vertices, dtype=bool)
+        referenced[self.F.ravel()] = True
+        self.referenced = referenced
+        n_unref = int(self.n_vertices - referenced.sum())
+        if n_unref:
+            warnings.warn(
+                f"{label}: {n_unref} vertices are referenced by no triangle; they get no "
+                "heat-kernel coordinates and are mapped to -1 (source) / never chosen (target)",
+                ShapeWarning,
+                stacklevel=2,
+            )
+
+    # -- construction ---------------------------------------------------------------
+    @classmethod
+    def load(cls, path: str | os.PathLike[str], **kwargs: Any) -> Shape:
+        """Read a mesh file (OFF, PLY, OBJ, STL) keeping the file's own vertex ids."""
+        import trimesh
+
+        p = Path(path)
+        if not p.exists():
+            raise InputError(f"{p}: no such file")
+        if p.is_dir():
+            raise InputError(f"{p}: is a directory, not a mesh file")
+        if p.suffix.lower() not in _SUFFIXES:
+            raise InputError(
+                f"{p}: unsupported mesh format {p.suffix!r} (use one of "
+                f"{', '.join(sorted(_SUFFIXES))})"
+            )
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                mesh = trimesh.load(str(p), process=False, force="mesh")
+        except Exception as exc:  # trimesh raises many kinds of errors on bad files
+            raise InputError(f"{p}: cannot be read as a mesh ({exc})") from None
+        if not isinstance(mesh, trimesh.Trimesh):
+            raise InputError(f"{p}: does not contain a triangle mesh")
+        kwargs.setdefault("name", p.stem)
+        shape = cls(mesh.vertices, mesh.faces, **kwargs)
+        shape.path = p
+        return shape
+
+    @classmethod
+    def from_trimesh(cls, mesh: Any, **kwargs: Any) -> Shape:
+        """Wrap a :class:`trimesh.Trimesh` (its vertices and faces are copied)."""
+        return cls(np.asarray(mesh.vertices), np.asarray(mesh.faces), **kwargs)
+
+    # -- basic properties -----------------------------------------------------------
+    @property
+    def n_vertices(self) -> int:
+        """Number of vertices ``n``."""
+        return int(self.V.shape[0])
+
+    @property
+    def n_faces(self) -> int:
+        """Number of triangles ``m``."""
+        return int(self.F.shape[0])
+
+    def __repr__(self) -> str:
+        label = f"{self.name!r}, " if self.name else ""
+        return f"Shape({label}n_vertices={self.n_vertices}, n_faces={self.n_faces})"
+
+    @property
+    def V_normalized(self) -> np.ndarray:
+        """Vertex positions scaled to total area 1, (n, 3) float64."""
+        return self.V / np.sqrt(self.area)
+
+    @property
+    def edges(self) -> np.ndarray:
+        """Unique undirected edges, (e, 2) int64 with ``edges[:, 0] < edges[:, 1]``."""
+        if "edges" not in self._derived:
+            e = np.concatenate([self.F[:, [0, 1]], self.F[:, [1, 2]], self.F[:, [2, 0]]])
+            e.sort(axis=1)
+            self._derived["edges"] = np.unique(e, axis=0)
+        return self._derived["edges"]
+
+    def adjacency(self) -> sp.csr_matrix:
+        """Vertex adjacency (edge graph), (n, n) boolean CSR."""
+        if "adj" not in self._derived:
+            e = self.edges
+            n = self.n_vertices
+            a = sp.coo_matrix((np.ones(len(e), dtype=bool), (e[:, 0], e[:, 1])), shape=(n, n))
+            self._derived["adj"] = (a + a.T).tocsr()
+        return self._derived["adj"]
+
+    def components(self) -> np.ndarray:
+        """Connected-component label of every vertex, (n,) int64."""
+        if "comp" not in self._derived:
+            _, labels = csgraph.connected_components(self.adjacency(), directed=False)
+            self._derived["comp"] = labels.astype(np.int64)
+        return self._derived["comp"]
+
+    def vertex_normals(self) -> np.ndarray:
+        """Area-weighted unit vertex normals, (n, 3) float64, from the face winding."""
+        if "normals" not in self._derived:
+            V, F = self.V, self.F
+            fn = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+            vn = np.zeros_like(V)
+            for c in range(3):
+                np.add.at(vn, F[:, c], fn)
+            norm = np.linalg.norm(vn, axis=1, keepdims=True)
+            self._derived["normals"] = vn / np.where(norm > 0, norm, 1.0)
+        return self._derived["normals"]
+
+    def laplacian(self) -> tuple[sp.csr_matrix, sp.dia_matrix]:
+        """Cotangent stiffness ``L`` and lumped mass ``M`` of the area-normalised shape."""
+        if "lap" not in self._derived:
+            Vn = self.V_normalized
+            L, n_bad = cotangent_laplacian(Vn, self.F)
+            if n_bad:
+                warnings.warn(
+                    f"{self.name or 'shape'}: {n_bad} zero-area triangles were skipped in "
+                    "the Laplacian",
+                    ShapeWarning,
+                    stacklevel=2,
+                )
+            self._derived["lap"] = (L, mass_matrix(Vn, self.F))
+        return self._derived["lap"]
+
+    # -- spectrum -------------------------------------------------------------------
+    def _cache_key(self, k: int) -> str:
+        h = hashlib.sha256()
+        h.update(f"hkmatch-spectrum-v{_CACHE_VERSION};k={k};".encode())
+        h.update(self.V.tobytes())
+        h.update(b";F;")
+        h.update(self.F.tobytes())
+        return h.hexdigest()[:32]
+
+    def spectrum(self, k: int = 100, *, cache_dir: str | os.PathLike[str] | None = None) -> Spectrum:
+        """The ``k`` smallest eigenpairs of the cotangent Laplacian, cached.
+
+        Parameters
+        ----------
+        k : int
+            Number of eigenpairs; must be smaller than the number of referenced vertices.
+        cache_dir : str or Path, optional
+            Directory of the disk cache; defaults to the shape's ``cache_dir``, then to
+            the ``HKMATCH_CACHE`` environment variable.  Files are keyed by a hash of
+            ``V``, ``F`` and ``k``, written atomically and ignored (with a warning)
+            when unreadable.
+
+        Returns
+        -------
+        Spectrum
+        """
+        k = _check_k(k, self)
+        if k in self._spectra:
+            return self._spectra[k]
+        for kk, s in self._spectra.items():  # a larger cached spectrum serves a smaller k
+            if kk > k:
+                spec = Spectrum(s.evals[:k].copy(), np.ascontiguousarray(s.evecs[:, :k]), min(s.n_zero, k))
+                self._spectra[k] = spec
+                return spec
+        directory = cache_dir or self.cache_dir or os.environ.get("HKMATCH_CACHE") or None
+        path = Path(directory) / f"spectrum-{self._cache_key(k)}.npz" if directory else None
+        spec = _read_cache(path, self) if path is not None else None
+        if spec is None:
+            spec = self._compute_spectrum(k)
+            if path is not None:
+                _write_cache(path, spec)
+        self._spectra[k] = spec
+        return spec
+
+    def _compute_spectrum(self, k: int) -> Spectrum:
+        L, M = self.laplacian()
+        ref = np.flatnonzero(self.referenced)
+        if len(ref) < self.n_vertices:
+            L = L[ref][:, ref]
+            M = sp.diags(M.diagonal()[ref])
+        n = L.shape[0]
+        if n <= _DENSE_LIMIT:
+            evals, evecs = scipy.linalg.eigh(L.toarray(), M.toarray(), subset_by_index=(0, k - 1))
+        else:
+            # shift-invert Lanczos around a small negative shift, so L - σM is positive
+            # definite; the shape has area 1, so σ is scale-free (λ_1 is O(10) there)
+            sigma = -1e-5
+            rng = np.random.default_rng(0)
+            v0 = rng.standard_normal(n)
+            evals, evecs = spla.eigsh(L.tocsc(), k=k, M=M.tocsc(), sigma=sigma, which="LM", v0=v0)
+        order = np.argsort(evals)
+        evals = np.clip(evals[order], 0.0, None)
+        evecs = evecs[:, order]
+        if len(ref) < self.n_vertices:
+            full = np.zeros((self.n_vertices, k))
+            full[ref] = evecs
+            evecs = full
+        n_comp = int(np.unique(self.components()[ref]).size)
+        if n_comp > 1:
+            warnings.warn(
+                f"{self.name or 'shape'}: the mesh has {n_comp} connected components; heat "
+                "does not cross components, so a component without a landmark is matched "
+                "by its heat kernel signature alone",
+                ShapeWarning,
+                stacklevel=3,
+            )
+        # eigenvalues that are zero up to solver noise: one per component
+        tol = 1e-8 * max(float(evals[-1]), 1.0)
+        n_zero = max(int(np.count_nonzero(evals <= tol)), min(n_comp, k))
+        return Spectrum(evals, np.ascontiguousarray(evecs), n_zero)
+
+
+def _check_k(k: Any, shape: Shape) -> int:
+    if isinstance(k, bool) or not isinstance(k, (int, np.integer)):
+        raise InputError(f"`k` must be an integer, got {k!r}")
+    k = int(k)
+    n_ref = int(shape.referenced.sum())
+    if k < 2:
+        raise InputError(f"`k` must be at least 2, got {k}")
+    if k >= n_ref:
+        raise InputError(
+            f"`k`={k} is too large for {shape.name or 'the shape'}: it must be smaller than "
+            f"the number of (referenced) vertices, {n_ref}"
+        )
+    return k
+
+
+def _read_cache(path: Path, shape: Shape) -> Spectrum | None:
+    if not path.exists():
+        return None
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            evals = np.array(z["evals"], dtype=np.float64)
+            evecs = np.ascontiguousarray(z["evecs"], dtype=np.float64)
+            n_zero = int(z["n_zero"])
+        if evecs.shape != (shape.n_vertices, evals.shape[0]) or not np.all(np.isfinite(evecs)):
+            raise ValueError("wrong shape or non-finite values")
+        return Spectrum(evals, evecs, n_zero)
+    except Exception as exc:
+        warnings.warn(
+            f"ignoring unreadable spectrum cache file {path} ({exc}); recomputing",
+            ShapeWarning,
+            stacklevel=3,
+        )
+        return None
+
+
+def _write_cache(path: Path, spec: Spectrum) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=".spectrum-", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            np.savez(fh, evals=spec.evals, evecs=spec.evecs, n_zero=np.int64(spec.n_zero))
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+ShapeLike = Union[Shape, str, "os.PathLike[str]", tuple, Any]
+
+
+def as_shape(obj: Any, name: str = "shape", **kwargs: Any) -> Shape:
+    """Turn a path, a :class:`trimesh.Trimesh`, a ``(V, F)`` pair or a Shape into a Shape.
+
+    Parameters
+    ----------
+    obj : Shape, str, Path, trimesh.Trimesh or (V, F)
+        The mesh.
+    name : str
+        The argument's name, used in error messages.
+    """
+    if isinstance(obj, Shape):
+        return obj
+    if isinstance(obj, (str, os.PathLike)):
+        return Shape.load(obj, **kwargs)
+    if isinstance(obj, (tuple, list)) and len(obj) == 2:
+        kwargs.setdefault("name", name)
+        return Shape(obj[0], obj[1], **kwargs)
+    if hasattr(obj, "vertices") and hasattr(obj, "faces"):
+        kwargs.setdefault("name", name)
+        return Shape.from_trimesh(obj, **kwargs)
+    raise InputError(
+        f"`{name}` must be a path, a trimesh.Trimesh, a (V, F) pair or an hkmatch.Shape, "
+        f"got {type(obj).__name__}"
+    )
+
