@@ -1,0 +1,97 @@
+"""Benchmark: exact L-infinity nearest neighbour, hkmatch vs scipy cKDTree(p=inf).
+
+Real heat-kernel-map vectors of two poses of one TOSCA class (subdivided once to
+~111k vertices); queries = source vectors, data = target vectors.
+
+    python benchmarks/bench_linf.py [--shape cat] [--src 0] [--dst 1] [--subset 5000]
+
+Data: $HKMATCH_DATA (default ../shared/data relative to the repo root).
+Eigenpairs and vectors are cached in /tmp/hkmatch_bench_*.npz.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import scipy
+import scipy.sparse as sp
+import scipy.sparse.linalg as sla
+from scipy.spatial import cKDTree
+
+REPO = Path(__file__).resolve().parent.parent
+DATA = Path(os.environ.get("HKMATCH_DATA", REPO.parent / "shared" / "data"))
+K_EIG = 100
+
+
+def cotan_laplacian(V: np.ndarray, F: np.ndarray) -> tuple[sp.csr_matrix, sp.csr_matrix]:
+    """Cotangent stiffness (positive semi-definite) and lumped barycentric mass."""
+    n = len(V)
+    i, j, k = F[:, 0], F[:, 1], F[:, 2]
+    e0, e1, e2 = V[k] - V[j], V[i] - V[k], V[j] - V[i]  # opposite i, j, k
+    area2 = np.linalg.norm(np.cross(e1, e2), axis=1)
+    safe = np.maximum(area2, 1e-300)
+
+    def cot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        return -np.einsum("ij,ij->i", a, b) / safe
+
+    c_i, c_j, c_k = cot(e1, e2), cot(e2, e0), cot(e0, e1)
+    rows = np.concatenate([j, k, i])
+    cols = np.concatenate([k, i, j])
+    w = 0.5 * np.concatenate([c_i, c_j, c_k])
+    W = sp.coo_matrix((w, (rows, cols)), shape=(n, n)).tocsr()
+    W = W + W.T
+    L = sp.diags(np.asarray(W.sum(axis=1)).ravel()) - W
+    mass = np.zeros(n)
+    np.add.at(mass, F.ravel(), np.repeat(area2 / 6.0, 3))
+    return L.tocsr(), sp.diags(mass).tocsr()
+
+
+def load_spectrum(name: str) -> tuple[np.ndarray, np.ndarray]:
+    cache = Path(f"/tmp/hkmatch_bench_{name}_sub1_k{K_EIG}.npz")
+    if cache.exists():
+        z = np.load(cache)
+        return z["evals"], z["evecs"]
+    import trimesh
+    import trimesh.remesh
+
+    mesh = trimesh.load(DATA / "tosca" / "meshes" / f"{name}.off", process=False)
+    V, F = trimesh.remesh.subdivide(np.asarray(mesh.vertices), np.asarray(mesh.faces))
+    V = np.asarray(V, dtype=np.float64)
+    F = np.asarray(F, dtype=np.int64)
+    area = 0.5 * np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1)
+    V = V / np.sqrt(area.sum())
+    L, M = cotan_laplacian(V, F)
+    t0 = time.perf_counter()
+    evals, evecs = sla.eigsh(L, K_EIG, M, sigma=-1e-8)
+    print(f"# eigsh {name}: n={len(V)} {time.perf_counter() - t0:.1f}s", file=sys.stderr)
+    order = np.argsort(evals)
+    evals, evecs = evals[order], np.ascontiguousarray(evecs[:, order])
+    np.savez(cache, evals=evals, evecs=evecs)
+    return evals, evecs
+
+
+def hkm(evecs: np.ndarray, evals: np.ndarray, times: np.ndarray, p: int) -> np.ndarray:
+    coef = times[None, :] * np.exp(-np.outer(evals, times)) * evecs[p][:, None]
+    return np.ascontiguousarray(evecs @ coef)
+
+
+def vectors(d: int, src: str, dst: str, landmark: int) -> tuple[np.ndarray, np.ndarray]:
+    cache = Path(f"/tmp/hkmatch_bench_hkm_{src}_{dst}_p{landmark}_d{d}.npz")
+    if cache.exists():
+        z = np.load(cache)
+        return z["query"], z["data"]
+    ev_s, phi_s = load_spectrum(src)
+    ev_t, phi_t = load_spectrum(dst)
+    lam1 = ev_s[1]  # first nonzero eigenvalue (one component)
+    times = np.geomspace(4 * np.log(10) / ev_s[-1], 4 * np.log(10) / lam1, d)
+    query = hkm(phi_s, ev_s, times, landmark)
+    data = hkm(phi_t, ev_t, times, landmark)
+    np.savez(cache, query=query, data=data, times=times)
+    return query, data
