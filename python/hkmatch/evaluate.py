@@ -60,7 +60,9 @@ def _as_shape(obj: Any, name: str) -> Shape:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", ShapeWarning)
             return Shape(obj[0], obj[1], name=name)
-    raise InputError(f"`{name}` must be an hkmatch.Shape or a (V, F) pair, got {type(obj).__name__}")
+    raise InputError(
+        f"`{name}` must be an hkmatch.Shape or a (V, F) pair, got {type(obj).__name__}"
+    )
 
 
 def _ids(x: Any, name: str, n: int, *, allow_unmatched: bool = False) -> np.ndarray:
@@ -68,7 +70,11 @@ def _ids(x: Any, name: str, n: int, *, allow_unmatched: bool = False) -> np.ndar
     if a.ndim != 1:
         raise InputError(f"`{name}` must be a 1-d array of vertex ids, got shape {a.shape}")
     if a.size and not np.issubdtype(a.dtype, np.integer):
-        if np.issubdtype(a.dtype, np.floating) and np.all(np.isfinite(a)) and np.all(a == np.round(a)):
+        if (
+            np.issubdtype(a.dtype, np.floating)
+            and np.all(np.isfinite(a))
+            and np.all(a == np.round(a))
+        ):
             a = a.astype(np.int64)
         else:
             raise InputError(f"`{name}` must hold integer vertex ids, got dtype {a.dtype}")
@@ -187,10 +193,14 @@ def pair_geodesic(target: Any, a: Any, b: Any, *, threads: int | None = None) ->
     a = _ids(a, "a", n)
     b = _ids(b, "b", n)
     if a.shape != b.shape:
-        raise InputError(f"`a` and `b` must have the same length, got {a.shape[0]} and {b.shape[0]}")
+        raise InputError(
+            f"`a` and `b` must have the same length, got {a.shape[0]} and {b.shape[0]}"
+        )
     fast = _core_pair_geodesic()
     if fast is not None and a.size:
-        d = fast(shape.V, shape.F, np.ascontiguousarray(a), np.ascontiguousarray(b), threads=threads)
+        d = fast(
+            shape.V, shape.F, np.ascontiguousarray(a), np.ascontiguousarray(b), threads=threads
+        )
         return np.asarray(d, dtype=np.float64)
     return _pair_geodesic_scipy(shape, a, b)
 
@@ -367,7 +377,7 @@ class Score:
         return np.searchsorted(e, t, side="right") / e.size
 
     def summary(self) -> dict[str, Any]:
-        """The scalar fields as a JSON-friendly dict (non-finite numbers become None)."""
+        """Return the scalar fields as a JSON-friendly dict (non-finite numbers become None)."""
 
         def num(x: float | None) -> float | None:
             return float(x) if x is not None and np.isfinite(x) else None
@@ -383,7 +393,9 @@ class Score:
         }
 
 
-def _truth_rows(truth: Any, n_source: int, n_target: int, name: str) -> tuple[np.ndarray, np.ndarray]:
+def _truth_rows(
+    truth: Any, n_source: int, n_target: int, name: str
+) -> tuple[np.ndarray, np.ndarray]:
     """Normalise a ground truth to row-paired ``(source_ids, target_ids)``."""
     if hasattr(truth, "source_ids") and hasattr(truth, "target_ids"):
         src, tgt = truth.source_ids, truth.target_ids
@@ -483,7 +495,9 @@ def score(
     # evaluation rows
     if isinstance(points, str):
         if points not in ("fps", "all"):
-            raise InputError(f"`points` must be None, 'fps', 'all' or an array of ids, got {points!r}")
+            raise InputError(
+                f"`points` must be None, 'fps', 'all' or an array of ids, got {points!r}"
+            )
     if points is None or (isinstance(points, str) and points == "fps"):
         cand = np.unique(t_src)
         if cand.size <= n_samples:
@@ -517,7 +531,9 @@ def score(
     if sym_pts is not None:
         parts_p += [f[sym_pts], f[sym_pts]]
         parts_t += [sym_tru, sym_dir_tru]
-    err_all = geodesic_error(tgt_shape, np.concatenate(parts_p), np.concatenate(parts_t), threads=threads)
+    err_all = geodesic_error(
+        tgt_shape, np.concatenate(parts_p), np.concatenate(parts_t), threads=threads
+    )
     m = pts.size
     errors = err_all[:m]
     n_unmatched = int(np.count_nonzero(~np.isfinite(errors)))
@@ -532,7 +548,9 @@ def score(
         if k:
             sym_mean = _finite_mean(sym_errors)
             ref = _finite_mean(sym_direct)
-            flipped = bool(np.isfinite(sym_mean) and np.isfinite(ref) and sym_mean < FLIP_RATIO * ref)
+            flipped = bool(
+                np.isfinite(sym_mean) and np.isfinite(ref) and sym_mean < FLIP_RATIO * ref
+            )
     return Score(
         points=pts,
         truth=tru,

@@ -24,6 +24,7 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
+
 import numpy as np
 
 from .shape import InputError
@@ -130,12 +131,15 @@ def read_sym_info(path: str | Path, n_labels: int) -> np.ndarray:
         if not parts:
             continue
         if len(parts) > 2 or not all(re.fullmatch(r"\d+", x) for x in parts):
-            raise InputError(f"{p}:{lineno}: expected one or two feature labels, got {line.strip()!r}")
+            raise InputError(
+                f"{p}:{lineno}: expected one or two feature labels, got {line.strip()!r}"
+            )
         a, b = int(parts[0]), int(parts[-1])
         for x in (a, b):
             if x >= n_labels:
                 raise InputError(
-                    f"{p}:{lineno}: feature label {x} is out of range (there are {n_labels} features)"
+                    f"{p}:{lineno}: feature label {x} is out of range "
+                    f"(there are {n_labels} features)"
                 )
         partner[a], partner[b] = b, a
     return partner
@@ -313,7 +317,9 @@ def load_benchmark(dataset_dir: str | Path) -> Benchmark:
         raise InputError(f"{root}: no such dataset folder")
     pairs_path = root / "pairs.tsv"
     if not pairs_path.is_file():
-        raise InputError(f"{pairs_path}: missing; a dataset folder needs a pairs.tsv of (source, target) names")
+        raise InputError(
+            f"{pairs_path}: missing; a dataset folder needs a pairs.tsv of (source, target) names"
+        )
     pairs = _read_pairs(pairs_path)
     vts: dict[str, Path] = {}
     for sub in ("corres", "corrs"):
