@@ -2,13 +2,18 @@ use std::time::Instant;
 
 fn read(path: &str) -> Vec<f64> {
     let b = std::fs::read(path).unwrap();
-    b.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().unwrap())).collect()
+    b.chunks_exact(8)
+        .map(|c| f64::from_le_bytes(c.try_into().unwrap()))
+        .collect()
 }
 
 fn main() {
     let args: Vec<String> = std::env::args().collect();
     let d: usize = args[1].parse().unwrap();
-    let nq: usize = args.get(2).map(|s| s.parse().unwrap()).unwrap_or(usize::MAX);
+    let nq: usize = args
+        .get(2)
+        .map(|s| s.parse().unwrap())
+        .unwrap_or(usize::MAX);
     let q = read(&format!("/tmp/q{d}.bin"));
     let x = read(&format!("/tmp/x{d}.bin"));
     let q = &q[..(nq * d).min(q.len())];
@@ -20,7 +25,14 @@ fn main() {
     let tq = t.elapsed().as_secs_f64();
     let s: f64 = dist.iter().sum();
     let mut out = Vec::new();
-    for (i, dd) in idx.iter().zip(&dist) { out.extend_from_slice(&(*i as f64).to_le_bytes()); out.extend_from_slice(&dd.to_le_bytes()); }
+    for (i, dd) in idx.iter().zip(&dist) {
+        out.extend_from_slice(&(*i as f64).to_le_bytes());
+        out.extend_from_slice(&dd.to_le_bytes());
+    }
     std::fs::write(format!("/tmp/res{d}.bin"), out).unwrap();
-    println!("d={d} n={} build {tb:.3}s query {tq:.3}s sumdist {s:.6} idx0 {}", q.len() / d, idx[0]);
+    println!(
+        "d={d} n={} build {tb:.3}s query {tq:.3}s sumdist {s:.6} idx0 {}",
+        q.len() / d,
+        idx[0]
+    );
 }

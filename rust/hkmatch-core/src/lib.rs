@@ -1,9 +1,18 @@
 //! Pure-Rust core of hkmatch: exact L∞ nearest neighbours, heat-kernel maps,
 //! landmark search, dense-map propagation and mesh geodesics between vertex pairs.
+//!
+//! All entry points validate their inputs and return [`CoreError`] rather than
+//! panicking; `threads: None` runs in rayon's global pool, `Some(n)` in a
+//! dedicated pool of `n` threads. Results do not depend on the thread count.
 
 pub mod error;
+pub mod geodesic;
+pub mod hkm;
 pub mod linf;
 pub mod pool;
 
 pub use error::{CoreError, Result};
+pub use geodesic::{pair_geodesic, EdgeGraph};
+pub use hkm::{heat_kernel_map, landmark_energies, propagate, Spectrum};
 pub use linf::{linf_nearest, LinfTree};
+pub use pool::check_threads;

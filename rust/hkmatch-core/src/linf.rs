@@ -128,7 +128,12 @@ fn box_lower_bound(q: &[f64], lo: &[f64], hi: &[f64], bound: f64) -> f64 {
             return m;
         }
     }
-    for ((a, l), h) in qc.remainder().iter().zip(lc.remainder()).zip(hc.remainder()) {
+    for ((a, l), h) in qc
+        .remainder()
+        .iter()
+        .zip(lc.remainder())
+        .zip(hc.remainder())
+    {
         m = fmax(m, fmax(l - a, a - h));
     }
     m
@@ -191,10 +196,13 @@ pub(crate) fn check_points(name: &'static str, rows: &[f64], d: usize) -> Result
     if d == 0 {
         return Err(invalid(name, "must have at least one column, got d = 0"));
     }
-    if rows.len() % d != 0 {
+    if !rows.len().is_multiple_of(d) {
         return Err(invalid(
             name,
-            format!("has {} values, not a whole number of rows of length {d}", rows.len()),
+            format!(
+                "has {} values, not a whole number of rows of length {d}",
+                rows.len()
+            ),
         ));
     }
     let n = rows.len() / d;
@@ -241,7 +249,11 @@ impl LinfTree {
         tree.build_nodes(&permuted, &idx, 0);
         tree.points = idx
             .iter()
-            .flat_map(|&i| permuted[i as usize * d..(i as usize + 1) * d].iter().copied())
+            .flat_map(|&i| {
+                permuted[i as usize * d..(i as usize + 1) * d]
+                    .iter()
+                    .copied()
+            })
             .collect();
         tree.index = idx;
         tree
@@ -254,7 +266,9 @@ impl LinfTree {
         let (lo, hi) = bbox(rows, d, idx);
         self.boxes.extend_from_slice(&lo);
         self.boxes.extend_from_slice(&hi);
-        let spread = (0..d).map(|j| hi[j] - lo[j]).fold(f64::NEG_INFINITY, f64::max);
+        let spread = (0..d)
+            .map(|j| hi[j] - lo[j])
+            .fold(f64::NEG_INFINITY, f64::max);
         self.nodes.push(Node {
             start: offset as u32,
             end: (offset + idx.len()) as u32,
