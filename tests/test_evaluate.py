@@ -6,10 +6,9 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 import trimesh
-from scipy.sparse.csgraph import dijkstra
-
 from hkmatch import evaluate as ev
 from hkmatch.shape import InputError, Shape
+from scipy.sparse.csgraph import dijkstra
 
 DATA = Path(
     os.environ.get("HKMATCH_DATA", Path(__file__).resolve().parents[1].parent / "shared" / "data")
