@@ -1,7 +1,418 @@
+//! Python bindings of hkmatch-core: thin wrappers that validate and convert
+//! arrays, release the GIL around the work and map core errors to `ValueError`.
+
+use hkmatch_core as core;
+use hkmatch_core::{CoreError, Spectrum};
+use numpy::ndarray::Array2;
+use numpy::prelude::*;
+use numpy::{PyArray1, PyArray2, PyArrayDyn, PyReadonlyArrayDyn, PyUntypedArray};
+use pyo3::exceptions::{PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
 
+/// `(index, distance)` arrays returned by the nearest-neighbour functions.
+type IndexAndDistance<'py> = (Bound<'py, PyArray1<i64>>, Bound<'py, PyArray1<f64>>);
+
+/// Wrapper that carries a [`CoreError`] to Python (orphan rule: `PyErr` and
+/// `CoreError` are both foreign here).
+struct PyCoreError(CoreError);
+
+impl From<CoreError> for PyCoreError {
+    fn from(e: CoreError) -> Self {
+        PyCoreError(e)
+    }
+}
+
+impl From<PyCoreError> for PyErr {
+    fn from(e: PyCoreError) -> PyErr {
+        match e.0 {
+            CoreError::ThreadPool(_) => PyRuntimeError::new_err(e.0.to_string()),
+            other => PyValueError::new_err(other.to_string()),
+        }
+    }
+}
+
+/// `.py()?` turns a core result into a `PyResult`.
+trait IntoPyResult<T> {
+    fn py(self) -> PyResult<T>;
+}
+
+impl<T> IntoPyResult<T> for Result<T, CoreError> {
+    fn py(self) -> PyResult<T> {
+        self.map_err(|e| PyCoreError(e).into())
+    }
+}
+
+/// A shape the way Python prints it: `(2, 3)`, `(5,)`.
+fn shape_str(shape: &[usize]) -> String {
+    match shape {
+        [n] => format!("({n},)"),
+        _ => format!(
+            "({})",
+            shape
+                .iter()
+                .map(|s| s.to_string())
+                .collect::<Vec<_>>()
+                .join(", ")
+        ),
+    }
+}
+
+fn describe(obj: &Bound<'_, PyAny>) -> String {
+    if let Ok(a) = obj.cast::<PyUntypedArray>() {
+        format!(
+            "an array of dtype {} and shape {}",
+            a.dtype(),
+            shape_str(a.shape())
+        )
+    } else {
+        match obj.get_type().name() {
+            Ok(n) => format!("an object of type {n}"),
+            Err(_) => "an object of unknown type".to_string(),
+        }
+    }
+}
+
+/// Borrow `obj` as a C-contiguous array of `T` with `ndim` dimensions, else `ValueError`.
+fn array<'py, T: numpy::Element>(
+    obj: &Bound<'py, PyAny>,
+    name: &str,
+    ndim: usize,
+    want: &str,
+) -> PyResult<PyReadonlyArrayDyn<'py, T>> {
+    let type_name = std::any::type_name::<T>();
+    let dtype = if type_name == "f64" {
+        "float64"
+    } else {
+        "int64"
+    };
+    let bad = || {
+        PyValueError::new_err(format!(
+            "`{name}` must be a C-contiguous {dtype} numpy array of shape {want}, got {}",
+            describe(obj)
+        ))
+    };
+    let a = obj.cast::<PyArrayDyn<T>>().map_err(|_| bad())?;
+    if a.ndim() != ndim || !a.is_c_contiguous() {
+        return Err(if a.ndim() != ndim {
+            bad()
+        } else {
+            PyValueError::new_err(format!(
+                "`{name}` must be C-contiguous (use numpy.ascontiguousarray), got a strided view of shape {}",
+                shape_str(a.shape())
+            ))
+        });
+    }
+    a.try_readonly()
+        .map_err(|e| PyValueError::new_err(format!("`{name}` cannot be read: {e}")))
+}
+
+fn opt_array<'py, T: numpy::Element>(
+    obj: Option<&Bound<'py, PyAny>>,
+    name: &str,
+    ndim: usize,
+    want: &str,
+) -> PyResult<Option<PyReadonlyArrayDyn<'py, T>>> {
+    match obj {
+        Some(o) if !o.is_none() => Ok(Some(array(o, name, ndim, want)?)),
+        _ => Ok(None),
+    }
+}
+
+fn slice<'a, T: numpy::Element>(a: &'a PyReadonlyArrayDyn<'_, T>) -> &'a [T] {
+    // Contiguity was checked in `array`.
+    a.as_slice().unwrap_or(&[])
+}
+
+/// The two arrays of a spectrum, borrowed.
+fn spectrum<'a>(
+    evecs: &'a PyReadonlyArrayDyn<'_, f64>,
+    evals: &'a PyReadonlyArrayDyn<'_, f64>,
+    names: (&'static str, &'static str),
+) -> PyResult<Spectrum<'a>> {
+    let s = evecs.shape();
+    Spectrum::new(slice(evecs), s[0], s[1], slice(evals), names).py()
+}
+
+/// Exact nearest neighbour of each query row under the (weighted) L∞ norm.
+///
+/// Parameters
+/// ----------
+/// query : (n, d) float64
+/// data : (m, d) float64
+/// weights : (d,) float64, optional
+///     Positive per-column weights; distances are computed as
+///     ``max_j |w_j q_j - w_j x_j|`` (coordinates are scaled by ``w`` first).
+/// threads : int, optional
+///     Number of threads (default: rayon's global pool).
+///
+/// Returns
+/// -------
+/// index : (n,) int64
+///     Row of ``data`` nearest to each query; ties go to the lowest index.
+/// distance : (n,) float64
+///     The L∞ distance to it.
+#[pyfunction]
+#[pyo3(signature = (query, data, weights=None, threads=None))]
+fn linf_nearest<'py>(
+    py: Python<'py>,
+    query: &Bound<'py, PyAny>,
+    data: &Bound<'py, PyAny>,
+    weights: Option<&Bound<'py, PyAny>>,
+    threads: Option<i64>,
+) -> PyResult<IndexAndDistance<'py>> {
+    let threads = core::check_threads(threads).py()?;
+    let q = array::<f64>(query, "query", 2, "(n, d)")?;
+    let x = array::<f64>(data, "data", 2, "(m, d)")?;
+    let w = opt_array::<f64>(weights, "weights", 1, "(d,)")?;
+    let d = q.shape()[1];
+    if x.shape()[1] != d {
+        return Err(PyValueError::new_err(format!(
+            "`data` must have as many columns as `query` ({d}), got shape {}",
+            shape_str(x.shape())
+        )));
+    }
+    let (qs, xs, ws) = (slice(&q), slice(&x), w.as_ref().map(slice));
+    let (idx, dist) = py
+        .detach(|| core::linf_nearest(qs, xs, d, ws, threads))
+        .py()?;
+    Ok((PyArray1::from_vec(py, idx), PyArray1::from_vec(py, dist)))
+}
+
+/// Heat-kernel map of a shape from landmark vertices.
+///
+/// Parameters
+/// ----------
+/// evecs : (n, k) float64
+///     Eigenvectors (M-orthonormal), one per column.
+/// evals : (k,) float64
+/// times : (T,) float64
+///     Positive diffusion times.
+/// landmarks : (L,) int64
+///     Landmark vertex ids.
+/// hks : bool
+///     Append the heat kernel signature block.
+/// threads : int, optional
+///
+/// Returns
+/// -------
+/// (n, L*T + (T if hks else 0)) float64
+///     Column ``l*T + j`` is ``t_j * sum_i exp(-t_j λ_i) φ_i(p_l) φ_i(x)``; the
+///     last ``T`` columns (with ``hks``) are ``t_j * sum_i exp(-t_j λ_i) φ_i(x)²``.
+#[pyfunction]
+#[pyo3(signature = (evecs, evals, times, landmarks, hks=false, threads=None))]
+fn heat_kernel_map<'py>(
+    py: Python<'py>,
+    evecs: &Bound<'py, PyAny>,
+    evals: &Bound<'py, PyAny>,
+    times: &Bound<'py, PyAny>,
+    landmarks: &Bound<'py, PyAny>,
+    hks: bool,
+    threads: Option<i64>,
+) -> PyResult<Bound<'py, PyArray2<f64>>> {
+    let threads = core::check_threads(threads).py()?;
+    let ev = array::<f64>(evecs, "evecs", 2, "(n, k)")?;
+    let el = array::<f64>(evals, "evals", 1, "(k,)")?;
+    let t = array::<f64>(times, "times", 1, "(T,)")?;
+    let lm = array::<i64>(landmarks, "landmarks", 1, "(L,)")?;
+    let s = spectrum(&ev, &el, ("evecs", "evals"))?;
+    let (ts, lms) = (slice(&t), slice(&lm));
+    let n = s.n;
+    let out = py
+        .detach(|| core::heat_kernel_map(&s, ts, lms, hks, threads))
+        .py()?;
+    let w = out.len() / n;
+    let arr =
+        Array2::from_shape_vec((n, w), out).map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
+    Ok(arr.into_pyarray(py))
+}
+
+/// Landmark energies of candidate landmark sets.
+///
+/// ``E_r = sum_{x in sample} min_y ||Φ_src(x) - Φ_tgt(y)||_∞²`` where the
+/// embeddings are heat-kernel maps (as in :func:`heat_kernel_map`) from the
+/// source and target landmarks of candidate ``r`` (plus the HKS block with
+/// ``hks``). Both shapes use their first ``min(k, k2)`` eigenpairs.
+///
+/// Parameters
+/// ----------
+/// src_evecs : (ns, k) float64
+/// src_evals : (k,) float64
+/// tgt_evecs : (nt, k2) float64
+/// tgt_evals : (k2,) float64
+/// times : (T,) float64
+/// candidates : (c, L, 2) int64
+///     ``candidates[r, l] = (source vertex, target vertex)``.
+/// sample : (s,) int64, optional
+///     Source vertices to sum over (all when None).
+/// hks : bool
+/// threads : int, optional
+///
+/// Returns
+/// -------
+/// (c,) float64
+#[pyfunction]
+#[pyo3(signature = (src_evecs, src_evals, tgt_evecs, tgt_evals, times, candidates, sample=None, hks=false, threads=None))]
+#[allow(clippy::too_many_arguments)]
+fn landmark_energies<'py>(
+    py: Python<'py>,
+    src_evecs: &Bound<'py, PyAny>,
+    src_evals: &Bound<'py, PyAny>,
+    tgt_evecs: &Bound<'py, PyAny>,
+    tgt_evals: &Bound<'py, PyAny>,
+    times: &Bound<'py, PyAny>,
+    candidates: &Bound<'py, PyAny>,
+    sample: Option<&Bound<'py, PyAny>>,
+    hks: bool,
+    threads: Option<i64>,
+) -> PyResult<Bound<'py, PyArray1<f64>>> {
+    let threads = core::check_threads(threads).py()?;
+    let se = array::<f64>(src_evecs, "src_evecs", 2, "(ns, k)")?;
+    let sl = array::<f64>(src_evals, "src_evals", 1, "(k,)")?;
+    let te = array::<f64>(tgt_evecs, "tgt_evecs", 2, "(nt, k2)")?;
+    let tl = array::<f64>(tgt_evals, "tgt_evals", 1, "(k2,)")?;
+    let t = array::<f64>(times, "times", 1, "(T,)")?;
+    let c = array::<i64>(candidates, "candidates", 3, "(c, L, 2)")?;
+    if c.shape()[2] != 2 {
+        return Err(PyValueError::new_err(format!(
+            "`candidates` must have shape (c, L, 2), got {}",
+            shape_str(c.shape())
+        )));
+    }
+    let smp = opt_array::<i64>(sample, "sample", 1, "(s,)")?;
+    let src = spectrum(&se, &sl, ("src_evecs", "src_evals"))?;
+    let tgt = spectrum(&te, &tl, ("tgt_evecs", "tgt_evals"))?;
+    let n_landmarks = c.shape()[1];
+    let (ts, cs, ss) = (slice(&t), slice(&c), smp.as_ref().map(slice));
+    let e = py
+        .detach(|| core::landmark_energies(&src, &tgt, ts, cs, n_landmarks, ss, hks, threads))
+        .py()?;
+    Ok(PyArray1::from_vec(py, e))
+}
+
+/// Dense map by L∞ nearest neighbours in the heat-kernel embedding.
+///
+/// For each source vertex (or each id in ``query``), the target vertex ``y``
+/// minimising ``||Φ_src(x) - Φ_tgt(y)||_∞`` with the embedding of
+/// :func:`landmark_energies` built from ``landmarks``.
+///
+/// Parameters
+/// ----------
+/// src_evecs : (ns, k) float64
+/// src_evals : (k,) float64
+/// tgt_evecs : (nt, k2) float64
+/// tgt_evals : (k2,) float64
+/// times : (T,) float64
+/// landmarks : (L, 2) int64
+///     ``(source vertex, target vertex)`` pairs.
+/// hks : bool
+/// query : (s,) int64, optional
+///     Source vertices to map (all when None).
+/// threads : int, optional
+///
+/// Returns
+/// -------
+/// index : (s,) or (ns,) int64
+///     Target vertex of each source vertex; ties go to the lowest id.
+/// distance : (s,) or (ns,) float64
+///     The L∞ embedding distance.
+#[pyfunction]
+#[pyo3(signature = (src_evecs, src_evals, tgt_evecs, tgt_evals, times, landmarks, hks=false, query=None, threads=None))]
+#[allow(clippy::too_many_arguments)]
+fn propagate<'py>(
+    py: Python<'py>,
+    src_evecs: &Bound<'py, PyAny>,
+    src_evals: &Bound<'py, PyAny>,
+    tgt_evecs: &Bound<'py, PyAny>,
+    tgt_evals: &Bound<'py, PyAny>,
+    times: &Bound<'py, PyAny>,
+    landmarks: &Bound<'py, PyAny>,
+    hks: bool,
+    query: Option<&Bound<'py, PyAny>>,
+    threads: Option<i64>,
+) -> PyResult<IndexAndDistance<'py>> {
+    let threads = core::check_threads(threads).py()?;
+    let se = array::<f64>(src_evecs, "src_evecs", 2, "(ns, k)")?;
+    let sl = array::<f64>(src_evals, "src_evals", 1, "(k,)")?;
+    let te = array::<f64>(tgt_evecs, "tgt_evecs", 2, "(nt, k2)")?;
+    let tl = array::<f64>(tgt_evals, "tgt_evals", 1, "(k2,)")?;
+    let t = array::<f64>(times, "times", 1, "(T,)")?;
+    let lm = array::<i64>(landmarks, "landmarks", 2, "(L, 2)")?;
+    if lm.shape()[1] != 2 {
+        return Err(PyValueError::new_err(format!(
+            "`landmarks` must have shape (L, 2), got {}",
+            shape_str(lm.shape())
+        )));
+    }
+    let q = opt_array::<i64>(query, "query", 1, "(s,)")?;
+    let src = spectrum(&se, &sl, ("src_evecs", "src_evals"))?;
+    let tgt = spectrum(&te, &tl, ("tgt_evecs", "tgt_evals"))?;
+    let (ts, lms, qs) = (slice(&t), slice(&lm), q.as_ref().map(slice));
+    let (idx, dist) = py
+        .detach(|| core::propagate(&src, &tgt, ts, lms, hks, qs, threads))
+        .py()?;
+    Ok((PyArray1::from_vec(py, idx), PyArray1::from_vec(py, dist)))
+}
+
+/// Shortest-path distances along mesh edges between vertex pairs.
+///
+/// Edge lengths are Euclidean; the graph is the undirected edge graph of the
+/// triangles. One Dijkstra per distinct source, stopped once its targets are settled.
+///
+/// Parameters
+/// ----------
+/// V : (n, 3) float64
+/// F : (m, 3) int64
+/// sources : (s,) int64
+/// targets : (s,) int64
+/// threads : int, optional
+///
+/// Returns
+/// -------
+/// (s,) float64
+///     Distance from ``sources[r]`` to ``targets[r]``; ``inf`` when unreachable.
+#[pyfunction]
+#[pyo3(signature = (V, F, sources, targets, threads=None))]
+#[allow(non_snake_case)]
+fn pair_geodesic<'py>(
+    py: Python<'py>,
+    V: &Bound<'py, PyAny>,
+    F: &Bound<'py, PyAny>,
+    sources: &Bound<'py, PyAny>,
+    targets: &Bound<'py, PyAny>,
+    threads: Option<i64>,
+) -> PyResult<Bound<'py, PyArray1<f64>>> {
+    let threads = core::check_threads(threads).py()?;
+    let v = array::<f64>(V, "V", 2, "(n, 3)")?;
+    let f = array::<i64>(F, "F", 2, "(m, 3)")?;
+    if v.shape()[1] != 3 {
+        return Err(PyValueError::new_err(format!(
+            "`V` must have shape (n, 3), got {}",
+            shape_str(v.shape())
+        )));
+    }
+    if f.shape()[1] != 3 {
+        return Err(PyValueError::new_err(format!(
+            "`F` must have shape (m, 3), got {}",
+            shape_str(f.shape())
+        )));
+    }
+    let s = array::<i64>(sources, "sources", 1, "(s,)")?;
+    let t = array::<i64>(targets, "targets", 1, "(s,)")?;
+    let (vs, fs, ss, tts) = (slice(&v), slice(&f), slice(&s), slice(&t));
+    let d = py
+        .detach(|| core::pair_geodesic(vs, fs, ss, tts, threads))
+        .py()?;
+    Ok(PyArray1::from_vec(py, d))
+}
+
+/// Rust core of hkmatch (exact L∞ search, heat-kernel maps, landmark search, geodesics).
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    m.add_function(wrap_pyfunction!(linf_nearest, m)?)?;
+    m.add_function(wrap_pyfunction!(heat_kernel_map, m)?)?;
+    m.add_function(wrap_pyfunction!(landmark_energies, m)?)?;
+    m.add_function(wrap_pyfunction!(propagate, m)?)?;
+    m.add_function(wrap_pyfunction!(pair_geodesic, m)?)?;
     Ok(())
 }
