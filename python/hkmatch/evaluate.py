@@ -50,6 +50,8 @@ FLIP_RATIO = 0.5
 _BLOCK = 1 << 24
 
 _graphs: weakref.WeakKeyDictionary[Shape, sp.csr_matrix] = weakref.WeakKeyDictionary()
+# evaluation points per source Shape: a benchmark scores each source against several targets
+_samples: weakref.WeakKeyDictionary[Shape, dict[tuple, np.ndarray]] = weakref.WeakKeyDictionary()
 
 
 # -- inputs ----------------------------------------------------------------------------
@@ -503,7 +505,13 @@ def score(
         if cand.size <= n_samples:
             rows = np.arange(t_src.size)
         else:
-            pts = farthest_point_sampling(src_shape, n_samples, int(cand[0]), candidates=cand)
+            key = (int(n_samples), int(cand.size), hash(cand.tobytes()))
+            cache = _samples.setdefault(src_shape, {})
+            if key not in cache:
+                cache[key] = farthest_point_sampling(
+                    src_shape, n_samples, int(cand[0]), candidates=cand
+                )
+            pts = cache[key]
             rows = _first_rows(t_src, pts, "points")
     elif isinstance(points, str):
         rows = np.arange(t_src.size)
