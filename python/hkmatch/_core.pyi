@@ -1,0 +1,89 @@
+"""Rust core of hkmatch (exact L∞ search, heat-kernel maps, landmark search, geodesics).
+
+All array arguments must be C-contiguous numpy arrays of the stated dtype
+(float64 or int64); anything else raises ``ValueError`` naming the argument.
+``threads=None`` uses rayon's global pool, ``threads=n`` a dedicated pool of
+``n >= 1`` threads. Results do not depend on the number of threads.
+"""
+
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = [
+    "__version__",
+    "heat_kernel_map",
+    "landmark_energies",
+    "linf_nearest",
+    "pair_geodesic",
+    "propagate",
+]
+
+__version__: str
+
+def linf_nearest(
+    query: NDArray[np.float64],
+    data: NDArray[np.float64],
+    weights: NDArray[np.float64] | None = None,
+    threads: int | None = None,
+) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+    """Exact L∞ nearest neighbour of each row of ``query`` (n, d) among ``data`` (m, d).
+
+    With ``weights`` (d,), distances are ``max_j |w_j q_j - w_j x_j|``.
+    Returns ``(index (n,) int64, distance (n,) float64)``; ties go to the lowest index.
+    """
+
+def heat_kernel_map(
+    evecs: NDArray[np.float64],
+    evals: NDArray[np.float64],
+    times: NDArray[np.float64],
+    landmarks: NDArray[np.int64],
+    hks: bool = False,
+    threads: int | None = None,
+) -> NDArray[np.float64]:
+    """Heat-kernel map, shape (n, L*T + (T if hks else 0)).
+
+    Column ``l*T + j``: ``t_j * sum_i exp(-t_j λ_i) φ_i(p_l) φ_i(x)``; with ``hks``
+    a last block ``t_j * sum_i exp(-t_j λ_i) φ_i(x)**2``.
+    """
+
+def landmark_energies(
+    src_evecs: NDArray[np.float64],
+    src_evals: NDArray[np.float64],
+    tgt_evecs: NDArray[np.float64],
+    tgt_evals: NDArray[np.float64],
+    times: NDArray[np.float64],
+    candidates: NDArray[np.int64],
+    sample: NDArray[np.int64] | None = None,
+    hks: bool = False,
+    threads: int | None = None,
+) -> NDArray[np.float64]:
+    """Energies ``E_r = sum_{x in sample} min_y ||Φ_src(x) - Φ_tgt(y)||_∞**2``, shape (c,).
+
+    ``candidates`` (c, L, 2): ``[r, l] = (source vertex, target vertex)``. Both shapes
+    use their first ``min(k, k2)`` eigenpairs.
+    """
+
+def propagate(
+    src_evecs: NDArray[np.float64],
+    src_evals: NDArray[np.float64],
+    tgt_evecs: NDArray[np.float64],
+    tgt_evals: NDArray[np.float64],
+    times: NDArray[np.float64],
+    landmarks: NDArray[np.int64],
+    hks: bool = False,
+    query: NDArray[np.int64] | None = None,
+    threads: int | None = None,
+) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+    """Dense map: L∞-nearest target vertex of each source vertex (or of each ``query`` id).
+
+    ``landmarks`` (L, 2) ``(source, target)`` pairs; returns ``(index, distance)``.
+    """
+
+def pair_geodesic(
+    V: NDArray[np.float64],
+    F: NDArray[np.int64],
+    sources: NDArray[np.int64],
+    targets: NDArray[np.int64],
+    threads: int | None = None,
+) -> NDArray[np.float64]:
+    """Edge-graph shortest-path distance from ``sources[r]`` to ``targets[r]`` (inf if none)."""
