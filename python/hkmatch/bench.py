@@ -220,8 +220,10 @@ def _default_matcher() -> Callable[..., Any]:
 
     m = getattr(hkmatch, "match", None)
     if m is None:
-        from .matching import match as m
-    return m
+        from .matching import match
+
+        return match
+    return m  # type: ignore[no-any-return]
 
 
 def _run_pair(

@@ -536,7 +536,7 @@ def score(
     # all geodesics in one call
     parts_p = [f[pts]]
     parts_t = [tru]
-    if sym_pts is not None:
+    if sym_pts is not None and sym_tru is not None and sym_dir_tru is not None:
         parts_p += [f[sym_pts], f[sym_pts]]
         parts_t += [sym_tru, sym_dir_tru]
     err_all = geodesic_error(

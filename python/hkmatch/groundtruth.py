@@ -21,6 +21,7 @@ row-paired ``.vts`` files (faust_r, tosca_r)
 
 from __future__ import annotations
 
+import os
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -304,7 +305,7 @@ def _read_pairs(path: Path) -> list[tuple[str, str]]:
     return pairs
 
 
-def load_benchmark(dataset_dir: str | Path) -> Benchmark:
+def load_benchmark(dataset_dir: str | os.PathLike[str]) -> Benchmark:
     """Read a dataset folder (see the module docstring for the layouts).
 
     Raises
