@@ -3,7 +3,8 @@
 Real heat-kernel-map vectors of two poses of one TOSCA class (subdivided once to
 ~111k vertices); queries = source vectors, data = target vectors.
 
-    python benchmarks/bench_linf.py [--shape cat] [--src 0] [--dst 1] [--subset 5000]
+    python benchmarks/bench_linf.py [--shape cat] [--src 0] [--dst 1] [--landmark 0]
+                                    [--subset 5000] [--dims 16 32] [--full-scipy]
 
 Data: $HKMATCH_DATA (default ../shared/data relative to the repo root).
 Eigenpairs and vectors are cached in /tmp/hkmatch_bench_*.npz.
@@ -14,7 +15,6 @@ from __future__ import annotations
 import argparse
 import os
 import platform
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -95,3 +95,94 @@ def vectors(d: int, src: str, dst: str, landmark: int) -> tuple[np.ndarray, np.n
     data = hkm(phi_t, ev_t, times, landmark)
     np.savez(cache, query=query, data=data, times=times)
     return query, data
+
+
+def machine() -> str:
+    cpu = platform.processor() or "unknown cpu"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{os.cpu_count()} logical cores, {cpu}, {platform.system()} {platform.release()}"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--shape", default="cat")
+    ap.add_argument("--src", default="0")
+    ap.add_argument("--dst", default="1")
+    ap.add_argument("--landmark", type=int, default=0, help="vertex id (same id on both poses)")
+    ap.add_argument("--subset", type=int, default=5000, help="queries timed with cKDTree")
+    ap.add_argument("--dims", type=int, nargs="+", default=[16, 32])
+    ap.add_argument("--runs", type=int, default=3)
+    ap.add_argument("--full-scipy", action="store_true", help="time cKDTree on all queries")
+    args = ap.parse_args()
+
+    import hkmatch
+    from hkmatch import _core
+
+    src, dst = f"{args.shape}{args.src}", f"{args.shape}{args.dst}"
+    rows = []
+    for d in args.dims:
+        query, data = vectors(d, src, dst, args.landmark)
+        n = len(query)
+        # hkmatch: median of `runs` runs on all queries (tree build included).
+        times = []
+        for _ in range(args.runs):
+            t0 = time.perf_counter()
+            idx, dist = _core.linf_nearest(query, data)
+            times.append(time.perf_counter() - t0)
+        ours = float(np.median(times))
+        # scipy: build + query, on all queries or a random subset (extrapolated).
+        rng = np.random.default_rng(0)
+        sub = (
+            np.arange(n) if args.full_scipy else np.sort(rng.choice(n, args.subset, replace=False))
+        )
+        t0 = time.perf_counter()
+        tree = cKDTree(data)
+        t_build = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        ref_d, ref_i = tree.query(query[sub], p=np.inf, workers=-1)
+        t_query = time.perf_counter() - t0
+        scipy_s = t_build + t_query * n / len(sub)
+        # Same answers on the subset: distances bitwise equal, indices equal up to ties.
+        assert np.array_equal(dist[sub], ref_d), "distances differ from cKDTree"
+        diff = np.flatnonzero(idx[sub] != ref_i)
+        for j in diff:
+            q = query[sub[j]]
+            dj = np.abs(data - q).max(axis=1)
+            tied = np.flatnonzero(dj == ref_d[j])
+            assert idx[sub[j]] == tied.min() and ref_i[j] in tied, "index differs beyond a tie"
+        rows.append((n, len(data), d, len(sub), scipy_s, ours, scipy_s / ours, len(diff)))
+        print(
+            f"# d={d}: ours {times}, scipy build {t_build:.3f}s + query {t_query:.2f}s"
+            f" on {len(sub)} queries",
+            file=sys.stderr,
+        )
+
+    print(f"machine : {machine()}")
+    print(
+        f"versions: python {platform.python_version()}, numpy {np.__version__}, "
+        f"scipy {scipy.__version__}, hkmatch {getattr(hkmatch, '__version__', _core.__version__)}"
+    )
+    print(
+        f"data    : TOSCA {src} -> {dst}, subdivided once, k={K_EIG}, landmark vertex "
+        f"{args.landmark}, times geomspace(4 ln10/λ_k, 4 ln10/λ_1, d) of {src}"
+    )
+    extra = "all queries" if args.full_scipy else f"{args.subset} random queries, extrapolated to n"
+    print(f"scipy   : cKDTree(data) + query(p=inf, workers=-1), {extra}")
+    print(f"hkmatch : _core.linf_nearest(query, data), default threads, median of {args.runs} runs")
+    print()
+    print("| n queries | m data | d | scipy s | hkmatch s | ratio | checked | index ties |")
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|")
+    for n, m, d, ns, sc, ou, ratio, ties in rows:
+        print(f"| {n} | {m} | {d} | {sc:.2f} | {ou:.3f} | {ratio:.0f}x | {ns} | {ties} |")
+    print()
+    print("reproduce: python benchmarks/bench_linf.py " + " ".join(sys.argv[1:]))
+
+
+if __name__ == "__main__":
+    main()
