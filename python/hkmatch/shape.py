@@ -420,3 +420,18 @@ def as_shape(obj: Any, name: str = "shape", **kwargs: Any) -> Shape:
         f"got {type(obj).__name__}"
     )
 
+
+
+def outward_normals(shape: Shape) -> np.ndarray:
+    """Vertex normals oriented so that the enclosed (signed) volume is positive.
+
+    A mesh whose triangles are wound inwards would otherwise report mirrored
+    orientations; for open meshes the signed volume about the centroid still
+    tells the dominant winding.
+    """
+    if "outward" not in shape._derived:
+        V, F = shape.V - shape.V.mean(axis=0), shape.F
+        vol = float(np.einsum("ij,ij->i", V[F[:, 0]], np.cross(V[F[:, 1]], V[F[:, 2]])).sum())
+        n = shape.vertex_normals()
+        shape._derived["outward"] = -n if vol < 0 else n
+    return shape._derived["outward"]

@@ -1,0 +1,227 @@
+"""The ``hkmatch`` command line: match, symmetry, demo, bench."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import tempfile
+import time
+import warnings
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from .shape import InputError
+
+__all__ = ["main"]
+
+
+def _landmark(text: str) -> tuple[int, int]:
+    try:
+        p, q = text.split(":")
+        return int(p), int(q)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"--landmark must look like P:Q (two vertex ids), got {text!r}"
+        ) from None
+
+
+def _versions() -> dict[str, str]:
+    import scipy
+    import trimesh
+
+    from . import __version__
+
+    return {
+        "hkmatch": __version__,
+        "numpy": np.__version__,
+        "scipy": scipy.__version__,
+        "trimesh": trimesh.__version__,
+        "python": platform.python_version(),
+    }
+
+
+def _write_atomic(path: Path, writer: Any) -> None:
+    """Write through a temporary file in the same folder, then rename over ``path``."""
+    path = Path(path)
+    directory = path.parent if str(path.parent) else Path(".")
+    if not directory.is_dir():
+        raise InputError(f"{path}: the folder {directory} does not exist")
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=directory)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            writer(fh)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def write_map(path: str | os.PathLike[str], mapping: np.ndarray) -> None:
+    """Write a vertex map: ``.npy`` by suffix, else one id per line; atomically."""
+    p = Path(path)
+    arr = np.asarray(mapping, dtype=np.int64)
+    if p.suffix.lower() == ".npy":
+        _write_atomic(p, lambda fh: np.save(fh, arr))
+    else:
+        _write_atomic(p, lambda fh: fh.write(("\n".join(map(str, arr.tolist())) + "\n").encode()))
+
+
+def _report(m: Any, args: argparse.Namespace, extra: dict[str, Any]) -> dict[str, Any]:
+    return {
+        **extra,
+        "landmarks": m.landmarks.tolist(),
+        "energy": m.energy,
+        "runner_up_ratio": None if not np.isfinite(m.runner_up_ratio) else m.runner_up_ratio,
+        "orientation": None if not np.isfinite(m.orientation) else m.orientation,
+        "timings": m.timings,
+        "params": m.params,
+        "times": m.times.tolist(),
+        "versions": _versions(),
+    }
+
+
+def _cmd_match(args: argparse.Namespace) -> int:
+    from .matching import match
+    from .shape import Shape
+
+    src = Shape.load(args.source)
+    tgt = Shape.load(args.target)
+    m = match(
+        src, tgt, k=args.k, n_times=args.times, landmarks=args.landmark or None,
+        threads=args.threads, progress=not args.quiet,
+    )
+    if args.json:
+        rep = _report(m, args, {"source": str(args.source), "target": str(args.target)})
+        _write_atomic(Path(args.json), lambda fh: fh.write(json.dumps(rep, indent=2).encode()))
+    write_map(args.output, m.map)
+    if not args.quiet:
+        print(f"{m!r}\nwrote {args.output}", file=sys.stderr)
+    return 0
+
+
+def _cmd_symmetry(args: argparse.Namespace) -> int:
+    from .matching import symmetry
+    from .shape import Shape
+
+    sh = Shape.load(args.shape)
+    m = symmetry(sh, k=args.k, n_times=args.times, threads=args.threads, progress=not args.quiet)
+    if args.json:
+        rep = _report(m, args, {"shape": str(args.shape)})
+        _write_atomic(Path(args.json), lambda fh: fh.write(json.dumps(rep, indent=2).encode()))
+    write_map(args.output, m.map)
+    if not args.quiet:
+        print(f"{m!r}\nwrote {args.output}", file=sys.stderr)
+    return 0
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from .datasets import articulated_pair
+    from .evaluate import geodesic_error
+    from .matching import match
+    from .shape import Shape
+
+    t0 = time.perf_counter()
+    pair = articulated_pair(args.n_vertices, seed=args.seed)
+    src = Shape(*pair.source, name="source")
+    tgt = Shape(*pair.target, name="target")
+    gen = time.perf_counter() - t0
+    m = match(src, tgt, k=args.k, n_times=args.times, threads=args.threads, progress=not args.quiet)
+    t1 = time.perf_counter()
+    err = geodesic_error(tgt, m.map, pair.truth)
+    ev = time.perf_counter() - t1
+    print(
+        f"hkmatch demo: articulated figure, {src.n_vertices} source / {tgt.n_vertices} target "
+        f"vertices (target permuted, rotated, scaled), seed {args.seed}"
+    )
+    print(f"  landmarks            {m.landmarks.tolist()}")
+    print(f"  runner-up ratio      {m.runner_up_ratio:.3f}   orientation {m.orientation:+.2f}")
+    print(f"  exact vertex         {np.mean(m.map == pair.truth):7.1%}")
+    print(f"  geodesic error<=0.01 {np.mean(err <= 0.01):7.1%}")
+    print(f"  geodesic error<=0.05 {np.mean(err <= 0.05):7.1%}")
+    print(f"  mean geodesic error  {float(np.mean(err)):.4f}   (units of sqrt(area))")
+    print("  timings (s):  " + "  ".join(
+        [f"generate {gen:.2f}"] + [f"{k} {v:.2f}" for k, v in m.timings.items()] + [f"evaluate {ev:.2f}"]
+    ))
+    return 0
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--k", type=int, default=100, help="eigenpairs per shape (default 100)")
+    p.add_argument("--times", type=int, default=16, help="number of time samples T (default 16)")
+    p.add_argument("--threads", type=int, default=None, help="threads (default: all cores)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> Any:  # usage errors exit 2 with one line
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of the ``hkmatch`` command."""
+    from . import __version__
+
+    ap = _Parser(prog="hkmatch", description="Heat-kernel correspondences between meshes.")
+    ap.add_argument("--version", action="version", version=f"hkmatch {__version__}")
+    sub = ap.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    p = sub.add_parser("match", help="dense map from SOURCE to TARGET")
+    p.add_argument("source", type=Path)
+    p.add_argument("target", type=Path)
+    p.add_argument("-o", "--output", required=True, type=Path, help="map file (.npy or text)")
+    p.add_argument("--landmark", action="append", type=_landmark, metavar="P:Q",
+                   help="a known correspondence (repeatable); skips the search")
+    p.add_argument("--json", type=Path, help="write a JSON report here")
+    _common(p)
+    p.set_defaults(func=_cmd_match)
+
+    p = sub.add_parser("symmetry", help="intrinsic self-symmetry map of SHAPE")
+    p.add_argument("shape", type=Path)
+    p.add_argument("-o", "--output", required=True, type=Path)
+    p.add_argument("--json", type=Path, help="write a JSON report here")
+    _common(p)
+    p.set_defaults(func=_cmd_symmetry)
+
+    p = sub.add_parser("demo", help="match the built-in articulated figure and score it")
+    p.add_argument("--n-vertices", type=int, default=5000)
+    p.add_argument("--seed", type=int, default=0)
+    _common(p)
+    p.set_defaults(func=_cmd_demo)
+
+    try:
+        from . import bench
+    except ImportError:  # pragma: no cover - bench is part of the package
+        bench = None
+    if bench is not None:
+        bench.add_parser(sub)
+    return ap
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the command line; returns the exit status."""
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    try:
+        with warnings.catch_warnings():
+            if getattr(args, "quiet", False):
+                warnings.simplefilter("ignore")
+            return int(args.func(args) or 0)
+    except InputError as exc:
+        print(f"hkmatch: error: {exc}", file=sys.stderr)
+        return 2
+    except ValueError as exc:
+        print(f"hkmatch: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("hkmatch: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,461 @@
+"""One-point (and two-point) isometric matching with the heat kernel."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .features import feature_time, features
+from .heat import _check_ids, default_times
+from .shape import InputError, Shape, Spectrum, as_shape, outward_normals
+
+__all__ = ["Match", "match", "symmetry"]
+
+CANDIDATE_DTYPE = np.dtype([("p", np.int64), ("q", np.int64), ("energy", np.float64)])
+
+#: how far apart (in units of sqrt(target area)) two solutions' images must lie
+#: on average to count as clearly different solutions for ``runner_up_ratio``
+DIFFERENT_SOLUTION = 0.1
+
+
+@dataclass(frozen=True)
+class Match:
+    """The result of :func:`match` or :func:`symmetry`.
+
+    Attributes
+    ----------
+    map : (n_source,) int64
+        Target vertex id of every source vertex (-1 for vertices no triangle uses).
+    distance : (n_source,) float64
+        L∞ residual ``‖Φ(x) − Ψ(map[x])‖∞`` in heat-kernel-map space (inf for -1).
+    landmarks : (L, 2) int64
+        The (source, target) landmark pairs the map was propagated from.
+    energy : float
+        ``E = Σ_x min_y ‖Φ(x) − Ψ(y)‖∞²`` of the chosen landmarks (without HKS
+        columns; on the search sample in automatic mode, on all vertices otherwise).
+    candidates : structured array (p int64, q int64, energy float64)
+        The ranked single-landmark table of the automatic search (empty when the
+        landmarks were given).
+    runner_up_ratio : float
+        Energy of the best clearly different solution over the chosen one's (>= 1
+        unless flip resolution preferred a higher-energy orientation). Close to 1:
+        an ambiguous, possibly mirrored, match. NaN when there was no alternative.
+    orientation : float
+        Orientation consistency of the map in [-1, 1]: +1 preserves the surface
+        orientation everywhere, -1 is a mirror image.
+    times : (T,) float64
+        The time samples (of the area-normalised shapes).
+    timings : dict
+        Seconds per stage.
+    params : dict
+        The options used.
+    """
+
+    map: np.ndarray
+    distance: np.ndarray
+    landmarks: np.ndarray
+    energy: float
+    candidates: np.ndarray
+    runner_up_ratio: float
+    orientation: float
+    times: np.ndarray
+    timings: dict = field(default_factory=dict)
+    params: dict = field(default_factory=dict)
+
+    def __repr__(self) -> str:
+        lm = ", ".join(f"({p}, {q})" for p, q in self.landmarks.tolist())
+        return (
+            f"Match(n_source={self.map.shape[0]}, landmarks=[{lm}], energy={self.energy:.4g}, "
+            f"runner_up_ratio={self.runner_up_ratio:.3f}, orientation={self.orientation:+.2f})"
+        )
+
+
+# ---------------------------------------------------------------------------------
+def _int_option(value: Any, name: str, lo: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < lo:
+        raise InputError(f"`{name}` must be an integer >= {lo}, got {value!r}")
+    return int(value)
+
+
+def _threads(threads: Any) -> int | None:
+    if threads is None:
+        return None
+    return _int_option(threads, "threads", 1)
+
+
+def _fps(points: np.ndarray, n: int, start: int = 0) -> np.ndarray:
+    """Euclidean farthest-point sampling (deterministic)."""
+    n = min(n, len(points))
+    chosen = np.empty(n, dtype=np.int64)
+    chosen[0] = start
+    d = np.linalg.norm(points - points[start], axis=1)
+    for i in range(1, n):
+        c = int(np.argmax(d))
+        chosen[i] = c
+        d = np.minimum(d, np.linalg.norm(points - points[c], axis=1))
+    return chosen
+
+
+class _Problem:
+    """Both spectra restricted to referenced vertices, ready for the Rust core."""
+
+    def __init__(self, src: Shape, tgt: Shape, k: int, n_times: int, times: Any) -> None:
+        self.src, self.tgt = src, tgt
+        self.ss: Spectrum = src.spectrum(k)
+        self.ts: Spectrum = tgt.spectrum(k)
+        if times is None:
+            self.times = default_times(self.ss, n_times)
+        else:
+            self.times = np.ascontiguousarray(times, dtype=np.float64).reshape(-1)
+            if self.times.size == 0 or not np.all(np.isfinite(self.times)) or np.any(self.times <= 0):
+                raise InputError("`times` must be a non-empty array of positive finite numbers")
+        # compact ids: only vertices some triangle uses take part
+        self.s_ids = np.flatnonzero(src.referenced)
+        self.t_ids = np.flatnonzero(tgt.referenced)
+        self.s_full = len(self.s_ids) == src.n_vertices
+        self.t_full = len(self.t_ids) == tgt.n_vertices
+        self.s_evecs = self.ss.evecs if self.s_full else np.ascontiguousarray(self.ss.evecs[self.s_ids])
+        self.t_evecs = self.ts.evecs if self.t_full else np.ascontiguousarray(self.ts.evecs[self.t_ids])
+        self.s_pos = np.full(src.n_vertices, -1, dtype=np.int64)
+        self.s_pos[self.s_ids] = np.arange(len(self.s_ids))
+        self.t_pos = np.full(tgt.n_vertices, -1, dtype=np.int64)
+        self.t_pos[self.t_ids] = np.arange(len(self.t_ids))
+
+    def compact(self, lm: np.ndarray) -> np.ndarray:
+        """Landmark pairs (..., 2) in file ids → compact ids."""
+        out = lm.copy()
+        out[..., 0] = self.s_pos[lm[..., 0]]
+        out[..., 1] = self.t_pos[lm[..., 1]]
+        return np.ascontiguousarray(out, dtype=np.int64)
+
+    def energies(self, cands: np.ndarray, sample: np.ndarray | None, threads: int | None) -> np.ndarray:
+        from . import _core
+
+        s = None if sample is None else np.ascontiguousarray(self.s_pos[sample])
+        return _core.landmark_energies(
+            self.s_evecs, self.ss.evals, self.t_evecs, self.ts.evals, self.times,
+            self.compact(cands), s, hks=False, threads=threads,
+        )
+
+    def propagate(
+        self, lm: np.ndarray, hks: bool, query: np.ndarray | None, threads: int | None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Map source vertices (file ids; all when None) → target file ids and residuals."""
+        from . import _core
+
+        q = None if query is None else np.ascontiguousarray(self.s_pos[query])
+        idx, dist = _core.propagate(
+            self.s_evecs, self.ss.evals, self.t_evecs, self.ts.evals, self.times,
+            self.compact(lm), hks=hks, query=q, threads=threads,
+        )
+        return self.t_ids[idx], dist
+
+
+class _Orientation:
+    """Coarse-scale orientation test of a map, on FPS samples of the source."""
+
+    def __init__(self, src: Shape, tgt: Shape, n_samples: int = 200, n_neighbors: int = 4) -> None:
+        ids = np.flatnonzero(src.referenced)
+        Vs = src.V_normalized
+        self.samples = ids[_fps(Vs[ids], n_samples)]
+        P = Vs[self.samples]
+        kk = min(n_neighbors + 1, len(P))
+        _, nb = cKDTree(P).query(P, k=kk)
+        nb = nb[:, 1:]
+        ii, jj = np.triu_indices(nb.shape[1], 1)
+        self.x = np.repeat(np.arange(len(P)), len(ii))
+        self.a = nb[:, ii].ravel()
+        self.b = nb[:, jj].ravel()
+        self.src_sign = self._signed(Vs, outward_normals(src), self.samples, self.x, self.a, self.b)
+        self.Vt = tgt.V_normalized
+        self.Nt = outward_normals(tgt)
+
+    @staticmethod
+    def _signed(V: np.ndarray, N: np.ndarray, pts: np.ndarray, x: Any, a: Any, b: Any) -> np.ndarray:
+        px, pa, pb = V[pts[x]], V[pts[a]], V[pts[b]]
+        u, w = pa - px, pb - px
+        c = np.einsum("ij,ij->i", N[pts[x]], np.cross(u, w))
+        scale = np.linalg.norm(u, axis=1) * np.linalg.norm(w, axis=1)
+        return np.divide(c, scale, out=np.zeros_like(c), where=scale > 0)
+
+    def score(self, image: np.ndarray) -> float:
+        """Orientation consistency in [-1, 1] of a map given on ``self.samples``."""
+        t = self._signed(self.Vt, self.Nt, image, self.x, self.a, self.b)
+        den = float(np.sum(np.abs(self.src_sign) * np.abs(t)))
+        return float(np.sum(self.src_sign * t) / den) if den > 0 else 0.0
+
+
+def _farthest_feature(spec: Spectrum, feats: np.ndarray, p: int, t: float) -> int:
+    """The feature with the least heat from ``p`` at time ``t`` (intrinsically farthest)."""
+    others = feats[feats != p]
+    if len(others) == 0:
+        return -1
+    w = np.exp(-t * spec.evals)
+    heat = spec.evecs[others] @ (w * spec.evecs[p])
+    return int(others[int(np.argmin(heat))])
+
+
+# ---------------------------------------------------------------------------------
+def match(
+    source: Any,
+    target: Any,
+    *,
+    k: int = 100,
+    n_times: int = 16,
+    times: Any = None,
+    landmarks: Any = None,
+    hks: bool = True,
+    threads: int | None = None,
+    seed: int = 0,
+    n_sample: int = 1000,
+    n_rescore: int = 8,
+    n_second: int = 4,
+    max_features: int = 30,
+    resolve_flips: bool = True,
+    exclude_identity: bool = False,
+    progress: bool = False,
+) -> Match:
+    """Dense correspondence from ``source`` to ``target`` with the heat kernel.
+
+    Automatic mode (``landmarks=None``) does exactly this:
+
+    1. Spectra: ``k`` smallest eigenpairs of the cotangent Laplacian of each
+       shape scaled to area 1 (cached on the :class:`Shape`).
+    2. Times: ``T = n_times`` samples ``geomspace(4 ln10/λ_k, 4 ln10/λ_1)`` of
+       the source spectrum, shared by both shapes.
+    3. Features: HKS maxima over the 2-ring at a large time, on each shape
+       (at most ``max_features``, strongest first).
+    4. Landmark search: ``E(p, q) = Σ_x min_y ‖Φ_p(x) − Ψ_q(y)‖∞²`` for every
+       feature pair, on a seeded random sample of ``n_sample`` source vertices;
+       the ``n_rescore`` best pairs are re-scored on every source vertex.
+    5. Second landmark: for each re-scored pair (p1, q1), ``p2`` is the source
+       feature farthest from ``p1`` (least heat at the feature time) and ``q2``
+       each of the ``n_second`` target features with the lowest ``E(p2, q2)``;
+       every combination is scored with the two-landmark energy on the sample.
+    6. Flips: the heat kernel is intrinsic and cannot tell a map from its mirror
+       image, so each combination's map on ~200 farthest-point samples is tested
+       for orientation (triples of neighbouring samples and the outward normals).
+       With ``resolve_flips`` the orientation-preserving combination
+       (score > 0) of lowest energy wins; otherwise, or when none preserves
+       orientation, the lowest energy wins.
+    7. Propagation: every source vertex takes its nearest target vertex under
+       L∞ in the two-landmark heat-kernel-map space, with the HKS block
+       ``t_j k_{t_j}(x, x)`` appended when ``hks``.
+
+    With ``landmarks=[(p, q), ...]`` steps 3-6 are skipped and the map is
+    propagated from the given pairs.
+
+    Parameters
+    ----------
+    source, target : Shape, path, trimesh.Trimesh or (V, F)
+        The meshes; ids in and out are the files' own, 0-based.
+    k : int
+        Eigenpairs per shape.
+    n_times : int
+        Number of time samples ``T``.
+    times : (T,) float64, optional
+        Explicit time samples (for area-normalised shapes) instead of the default.
+    landmarks : (L, 2) int64, optional
+        Known (source, target) correspondences; skip the search.
+    hks : bool
+        Append the HKS block in the propagation.
+    threads : int, optional
+        Threads of the Rust core (default: all cores). Results do not depend on it.
+    seed : int
+        Seed of the search sample.
+    n_sample, n_rescore, n_second, max_features : int
+        Search sizes, see above.
+    resolve_flips : bool
+        Prefer orientation-preserving solutions (step 6).
+    exclude_identity : bool
+        Reject candidate pairs (p, p) and solutions close to the identity map
+        (used by :func:`symmetry`).
+    progress : bool
+        Draw a stage progress bar on stderr.
+
+    Returns
+    -------
+    Match
+    """
+    from ._progress import Progress
+
+    t_start = time.perf_counter()
+    auto = landmarks is None
+    prog = Progress(7 if auto else 3, enabled=progress)
+    threads = _threads(threads)
+    k = _int_option(k, "k", 2)
+    n_times = _int_option(n_times, "n_times", 1)
+    n_sample = _int_option(n_sample, "n_sample", 1)
+    n_rescore = _int_option(n_rescore, "n_rescore", 1)
+    n_second = _int_option(n_second, "n_second", 1)
+    max_features = _int_option(max_features, "max_features", 1)
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
+        raise InputError(f"`seed` must be an integer, got {seed!r}")
+    with prog.stage("load"):
+        src = as_shape(source, "source")
+        tgt = target if target is source else as_shape(target, "target")
+    lm_user = None
+    if not auto:
+        lm_user = np.asarray(landmarks)
+        if lm_user.ndim == 1 and lm_user.size == 2:
+            lm_user = lm_user.reshape(1, 2)
+        if lm_user.ndim != 2 or lm_user.shape[1] != 2 or lm_user.shape[0] == 0:
+            raise InputError(
+                f"`landmarks` must be a non-empty list of (source, target) id pairs, got shape "
+                f"{lm_user.shape}"
+            )
+        _check_ids(lm_user[:, 0], src.n_vertices, "landmarks (source ids)")
+        _check_ids(lm_user[:, 1], tgt.n_vertices, "landmarks (target ids)")
+        lm_user = lm_user.astype(np.int64)
+        for col, sh, side in ((0, src, "source"), (1, tgt, "target")):
+            unref = ~sh.referenced[lm_user[:, col]]
+            if np.any(unref):
+                raise InputError(
+                    f"`landmarks` uses {side} vertex {int(lm_user[unref, col][0])}, which no "
+                    "triangle references"
+                )
+    with prog.stage("spectrum"):
+        pb = _Problem(src, tgt, k, n_times, times)
+    params = dict(
+        k=k, n_times=len(pb.times), hks=bool(hks), seed=int(seed), n_sample=n_sample,
+        n_rescore=n_rescore, n_second=n_second, max_features=max_features,
+        resolve_flips=bool(resolve_flips), landmarks_given=not auto,
+    )
+    cands = np.zeros(0, dtype=CANDIDATE_DTYPE)
+    ratio = float("nan")
+    orient = _Orientation(src, tgt)
+    if auto:
+        chosen, energy, cands, ratio, orientation = _search(
+            pb, prog, threads=threads, seed=int(seed), n_sample=n_sample, n_rescore=n_rescore,
+            n_second=n_second, max_features=max_features, resolve_flips=resolve_flips,
+            exclude_identity=exclude_identity, orient=orient,
+        )
+    else:
+        chosen = lm_user
+        with prog.stage("energy"):
+            energy = float(pb.energies(chosen[None], None, threads)[0])
+        orientation = float("nan")
+    with prog.stage("propagation"):
+        img, dist = pb.propagate(chosen, bool(hks), None if pb.s_full else pb.s_ids, threads)
+        full_map = np.full(src.n_vertices, -1, dtype=np.int64)
+        full_dist = np.full(src.n_vertices, np.inf)
+        full_map[pb.s_ids] = img
+        full_dist[pb.s_ids] = dist
+        orientation = orient.score(full_map[orient.samples])
+    prog.close()
+    timings = dict(prog.timings)
+    timings["total"] = time.perf_counter() - t_start
+    return Match(
+        map=full_map, distance=full_dist, landmarks=np.asarray(chosen, dtype=np.int64),
+        energy=float(energy), candidates=cands, runner_up_ratio=float(ratio),
+        orientation=float(orientation), times=pb.times, timings=timings, params=params,
+    )
+
+
+def _search(
+    pb: _Problem,
+    prog: Any,
+    *,
+    threads: int | None,
+    seed: int,
+    n_sample: int,
+    n_rescore: int,
+    n_second: int,
+    max_features: int,
+    resolve_flips: bool,
+    exclude_identity: bool,
+    orient: _Orientation,
+) -> tuple[np.ndarray, float, np.ndarray, float, float]:
+    src, tgt = pb.src, pb.tgt
+    with prog.stage("features"):
+        P = features(src, k=pb.ss, max_features=max_features)
+        Q = features(tgt, k=pb.ts, max_features=max_features)
+        if len(P) == 0 or len(Q) == 0:
+            raise InputError(
+                f"no feature points found on the {'source' if len(P) == 0 else 'target'}; "
+                "give `landmarks` explicitly"
+            )
+    rng = np.random.default_rng(seed)
+    sample = np.sort(rng.choice(pb.s_ids, size=min(n_sample, len(pb.s_ids)), replace=False))
+    with prog.stage("landmark search"):
+        pp, qq = np.meshgrid(P, Q, indexing="ij")
+        pairs = np.stack([pp.ravel(), qq.ravel()], axis=1)
+        if exclude_identity:
+            pairs = pairs[pairs[:, 0] != pairs[:, 1]]
+        if len(pairs) == 0:
+            raise InputError("no candidate landmark pairs other than the identity")
+        e1 = pb.energies(pairs[:, None, :], sample, threads)
+        order = np.lexsort((pairs[:, 1], pairs[:, 0], e1))
+        pairs, e1 = pairs[order], e1[order]
+        cands = np.zeros(len(pairs), dtype=CANDIDATE_DTYPE)
+        cands["p"], cands["q"], cands["energy"] = pairs[:, 0], pairs[:, 1], e1
+        top = pairs[: min(n_rescore, len(pairs))]
+        if len(sample) < len(pb.s_ids):
+            full = pb.energies(top[:, None, :], None, threads)
+            top = top[np.lexsort((top[:, 1], top[:, 0], full))]
+    with prog.stage("second landmark"):
+        t_feat = feature_time(pb.ss)
+        e1_of = {(int(a), int(b)): float(e) for a, b, e in zip(pairs[:, 0], pairs[:, 1], e1)}
+        combos = []
+        for p1, q1 in top.tolist():
+            p2 = _farthest_feature(pb.ss, P, p1, t_feat)
+            if p2 < 0:
+                combos.append([[p1, q1], [p1, q1]])
+                continue
+            q2s = sorted((q for q in Q.tolist() if q != q1), key=lambda q: (e1_of.get((p2, q), np.inf), q))
+            for q2 in q2s[:n_second]:
+                combos.append([[p1, q1], [p2, q2]])
+        combos_a = np.asarray(combos, dtype=np.int64)
+        e2 = pb.energies(combos_a, sample, threads)
+    with prog.stage("orientation"):
+        images = []
+        scores = np.empty(len(combos_a))
+        for r, c in enumerate(combos_a):
+            img, _ = pb.propagate(c, False, orient.samples, threads)
+            images.append(img)
+            scores[r] = orient.score(img)
+        images_a = np.asarray(images)
+        if exclude_identity:
+            same = np.mean(images_a == orient.samples[None, :], axis=1)
+            keep = same < 0.5
+            if np.any(keep):
+                e2 = np.where(keep, e2, np.inf)
+        rank = np.lexsort((np.arange(len(e2)), e2))
+        best = rank[0]
+        if resolve_flips:
+            good = [r for r in rank if scores[r] > 0 and np.isfinite(e2[r])]
+            if good:
+                best = good[0]
+        Vt = pb.tgt.V_normalized
+        sep = np.linalg.norm(Vt[images_a] - Vt[images_a[best]][None], axis=2).mean(axis=1)
+        others = [r for r in rank if r != best and sep[r] > DIFFERENT_SOLUTION and np.isfinite(e2[r])]
+        ratio = float(e2[others[0]] / e2[best]) if others and e2[best] > 0 else float("nan")
+    return combos_a[best], float(e2[best]), cands, ratio, float(scores[best])
+
+
+def symmetry(shape: Any, **options: Any) -> Match:
+    """Intrinsic self-symmetry: the shape matched to itself, excluding the identity.
+
+    Candidate pairs (p, p) are excluded and solutions that map most samples to
+    themselves are rejected, so for a left-right symmetric shape the result is
+    the mirror map.  Orientation is not enforced (a mirror symmetry reverses it).
+
+    Parameters
+    ----------
+    shape : Shape, path, trimesh.Trimesh or (V, F)
+    **options
+        Passed to :func:`match` (``k``, ``n_times``, ``hks``, ``threads``, ...).
+
+    Returns
+    -------
+    Match
+    """
+    sh = as_shape(shape, "shape")
+    options.setdefault("resolve_flips", False)
+    if options.get("landmarks") is not None:
+        raise InputError("`landmarks` cannot be given to symmetry(); use match(shape, shape, ...)")
+    return match(sh, sh, exclude_identity=True, **options)
