@@ -259,30 +259,38 @@ impl LinfTree {
         tree
     }
 
-    /// Create nodes for the already-ordered range `idx` starting at `offset`.
+    /// Create nodes for the already-ordered range `idx` starting at `offset`
+    /// (pre-order, root = 0). Any split gives correct bounds (each box is the
+    /// tight box of its own points); splitting at the middle of the `kd_order`
+    /// sequence reproduces its median splits, which is what makes them tight.
+    /// Leaf boxes come from the points, inner boxes are unions of their children.
     fn build_nodes(&mut self, rows: &[f64], idx: &[u32], offset: usize) -> u32 {
         let d = self.d;
         let id = self.nodes.len() as u32;
-        let (lo, hi) = bbox(rows, d, idx);
-        self.boxes.extend_from_slice(&lo);
-        self.boxes.extend_from_slice(&hi);
-        let spread = (0..d)
-            .map(|j| hi[j] - lo[j])
-            .fold(f64::NEG_INFINITY, f64::max);
         self.nodes.push(Node {
             start: offset as u32,
             end: (offset + idx.len()) as u32,
             left: NONE,
             right: NONE,
         });
-        if idx.len() <= LEAF_SIZE || spread <= 0.0 {
+        let b0 = self.boxes.len();
+        if idx.len() <= LEAF_SIZE {
+            let (lo, hi) = bbox(rows, d, idx);
+            self.boxes.extend_from_slice(&lo);
+            self.boxes.extend_from_slice(&hi);
             return id;
         }
+        self.boxes.resize(b0 + 2 * d, 0.0);
         let mid = idx.len() / 2;
         let left = self.build_nodes(rows, &idx[..mid], offset);
         let right = self.build_nodes(rows, &idx[mid..], offset + mid);
         self.nodes[id as usize].left = left;
         self.nodes[id as usize].right = right;
+        let (l0, r0) = (left as usize * 2 * d, right as usize * 2 * d);
+        for j in 0..d {
+            self.boxes[b0 + j] = self.boxes[l0 + j].min(self.boxes[r0 + j]);
+            self.boxes[b0 + d + j] = self.boxes[l0 + d + j].max(self.boxes[r0 + d + j]);
+        }
         id
     }
 
