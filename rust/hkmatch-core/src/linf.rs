@@ -26,6 +26,8 @@ const LEAF_SIZE: usize = 32;
 /// Queries per parallel task; each task carries its seed from query to query.
 const CHUNK: usize = 128;
 const NONE: u32 = u32::MAX;
+/// Points sampled to pick the split dimension of large ranges.
+const SPREAD_SAMPLE: usize = 1024;
 
 #[derive(Clone, Copy, Debug)]
 struct Node {
@@ -141,12 +143,24 @@ fn box_lower_bound(q: &[f64], lo: &[f64], hi: &[f64], bound: f64) -> f64 {
 
 /// Reorder `idx` (ids of rows of `rows`, `d` columns) by recursive median splits
 /// along the dimension of largest spread: consecutive ids are close in space.
-/// Calls `on_node(idx_slice, offset, depth)` before splitting... (kept simple: no callback).
 fn kd_order(rows: &[f64], d: usize, idx: &mut [u32], leaf: usize) {
     if idx.len() <= leaf {
         return;
     }
-    let (s, spread) = widest_dim(rows, d, idx);
+    // For large ranges the split dimension is chosen from a strided sample: it
+    // only affects efficiency, never correctness (boxes are computed exactly).
+    let (s, spread) = if idx.len() > 4 * SPREAD_SAMPLE {
+        let step = idx.len() / SPREAD_SAMPLE;
+        let sample: Vec<u32> = idx.iter().step_by(step).copied().collect();
+        let (s, spread) = widest_dim(rows, d, &sample);
+        if spread > 0.0 {
+            (s, spread)
+        } else {
+            widest_dim(rows, d, idx)
+        }
+    } else {
+        widest_dim(rows, d, idx)
+    };
     if spread <= 0.0 {
         return;
     }
