@@ -97,7 +97,7 @@ fn array<'py, T: numpy::Element>(
             bad()
         } else {
             PyValueError::new_err(format!(
-                "`{name}` must be C-contiguous (use numpy.ascontiguousarray), got a strided view of shape {}",
+                "`{name}` must be C-contiguous (use numpy.ascontiguousarray), got a non-C-contiguous array (Fortran order or strided view) of shape {}",
                 shape_str(a.shape())
             ))
         });
