@@ -16,10 +16,16 @@ from .shape import InputError, Shape, Spectrum, as_shape, outward_normals
 __all__ = ["Match", "match", "symmetry"]
 
 CANDIDATE_DTYPE = np.dtype([("p", np.int64), ("q", np.int64), ("energy", np.float64)])
+SOLUTION_DTYPE = np.dtype(
+    [("landmarks", np.int64, (2, 2)), ("energy", np.float64), ("orientation", np.float64)]
+)
 
 #: how far apart (in units of sqrt(target area)) two solutions' images must lie
 #: on average to count as clearly different solutions for ``runner_up_ratio``
 DIFFERENT_SOLUTION = 0.1
+#: a solution counts as orientation preserving when its orientation score is at
+#: least this fraction of the best score among the scored solutions
+ORIENTATION_BAR = 0.5
 
 
 @dataclass(frozen=True)
@@ -47,6 +53,9 @@ class Match:
     orientation : float
         Orientation consistency of the map in [-1, 1]: +1 preserves the surface
         orientation everywhere, -1 is a mirror image.
+    solutions : structured array (landmarks int64 (2, 2), energy float64, orientation float64)
+        Every two-landmark combination the automatic search scored, by energy
+        (empty when the landmarks were given).
     times : (T,) float64
         The time samples (of the area-normalised shapes).
     timings : dict
@@ -62,6 +71,7 @@ class Match:
     candidates: np.ndarray
     runner_up_ratio: float
     orientation: float
+    solutions: np.ndarray
     times: np.ndarray
     timings: dict = field(default_factory=dict)
     params: dict = field(default_factory=dict)
@@ -156,35 +166,59 @@ class _Problem:
 
 
 class _Orientation:
-    """Coarse-scale orientation test of a map, on FPS samples of the source."""
+    """Coarse-scale orientation test of a map.
 
-    def __init__(self, src: Shape, tgt: Shape, n_samples: int = 200, n_neighbors: int = 4) -> None:
+    The source is cut into ``n_cells`` cells around farthest-point samples; a
+    map is evaluated on up to ``per_cell`` vertices of every cell and each cell
+    is represented by the mean position and mean normal of its images, which
+    averages out the vertex-level noise of a heat-kernel map.  For triples of
+    neighbouring cells the sign of ``n · (a - x) × (b - x)`` on the source is
+    compared with the same on the target: +1 everywhere for an orientation
+    preserving map, -1 for a mirror image.
+    """
+
+    def __init__(
+        self, src: Shape, tgt: Shape, n_cells: int = 100, per_cell: int = 16, n_neighbors: int = 4
+    ) -> None:
         ids = np.flatnonzero(src.referenced)
         Vs = src.V_normalized
-        self.samples = ids[_fps(Vs[ids], n_samples)]
-        P = Vs[self.samples]
-        kk = min(n_neighbors + 1, len(P))
-        _, nb = cKDTree(P).query(P, k=kk)
-        nb = nb[:, 1:]
+        centres = ids[_fps(Vs[ids], n_cells)]
+        nc = len(centres)
+        _, label = cKDTree(Vs[centres]).query(Vs[ids])
+        order = np.random.default_rng(0).permutation(len(ids))
+        order = order[np.argsort(label[order], kind="stable")]
+        lab = label[order]
+        rank = np.arange(len(order)) - np.searchsorted(lab, lab)
+        keep = rank < per_cell
+        self.query = np.ascontiguousarray(ids[order[keep]])
+        self.cell = lab[keep]
+        self.counts = np.bincount(self.cell, minlength=nc).astype(np.float64)
+        kk = min(n_neighbors + 1, nc)
+        _, nb = cKDTree(Vs[centres]).query(Vs[centres], k=kk)
+        nb = np.atleast_2d(nb)[:, 1:]
         ii, jj = np.triu_indices(nb.shape[1], 1)
-        self.x = np.repeat(np.arange(len(P)), len(ii))
+        self.x = np.repeat(np.arange(nc), len(ii))
         self.a = nb[:, ii].ravel()
         self.b = nb[:, jj].ravel()
-        self.src_sign = self._signed(Vs, outward_normals(src), self.samples, self.x, self.a, self.b)
+        self.src_sign = self._signed(Vs, outward_normals(src), self.query)
         self.Vt = tgt.V_normalized
         self.Nt = outward_normals(tgt)
 
-    @staticmethod
-    def _signed(V: np.ndarray, N: np.ndarray, pts: np.ndarray, x: Any, a: Any, b: Any) -> np.ndarray:
-        px, pa, pb = V[pts[x]], V[pts[a]], V[pts[b]]
-        u, w = pa - px, pb - px
-        c = np.einsum("ij,ij->i", N[pts[x]], np.cross(u, w))
+    def _mean(self, values: np.ndarray) -> np.ndarray:
+        out = np.zeros((len(self.counts), 3))
+        np.add.at(out, self.cell, values)
+        return out / np.maximum(self.counts, 1.0)[:, None]
+
+    def _signed(self, V: np.ndarray, N: np.ndarray, pts: np.ndarray) -> np.ndarray:
+        P, Nm = self._mean(V[pts]), self._mean(N[pts])
+        u, w = P[self.a] - P[self.x], P[self.b] - P[self.x]
+        c = np.einsum("ij,ij->i", Nm[self.x], np.cross(u, w))
         scale = np.linalg.norm(u, axis=1) * np.linalg.norm(w, axis=1)
         return np.divide(c, scale, out=np.zeros_like(c), where=scale > 0)
 
     def score(self, image: np.ndarray) -> float:
-        """Orientation consistency in [-1, 1] of a map given on ``self.samples``."""
-        t = self._signed(self.Vt, self.Nt, image, self.x, self.a, self.b)
+        """Orientation consistency in [-1, 1] of a map given on ``self.query``."""
+        t = self._signed(self.Vt, self.Nt, image)
         den = float(np.sum(np.abs(self.src_sign) * np.abs(t)))
         return float(np.sum(self.src_sign * t) / den) if den > 0 else 0.0
 
@@ -237,11 +271,14 @@ def match(
        each of the ``n_second`` target features with the lowest ``E(p2, q2)``;
        every combination is scored with the two-landmark energy on the sample.
     6. Flips: the heat kernel is intrinsic and cannot tell a map from its mirror
-       image, so each combination's map on ~200 farthest-point samples is tested
-       for orientation (triples of neighbouring samples and the outward normals).
-       With ``resolve_flips`` the orientation-preserving combination
-       (score > 0) of lowest energy wins; otherwise, or when none preserves
-       orientation, the lowest energy wins.
+       image, so each combination's map (with the HKS block when ``hks``) is
+       tested for orientation at a coarse scale: on 100 farthest-point cells of
+       the source (16 vertices each, their images averaged), the sign of
+       ``n · (a − x) × (b − x)`` for triples of neighbouring cells is compared
+       between source and target (outward normals), giving a score in [-1, 1].
+       With ``resolve_flips`` the lowest-energy combination whose score is at
+       least half the best score wins; when no score is positive, or without
+       ``resolve_flips``, the lowest energy wins.
     7. Propagation: every source vertex takes its nearest target vertex under
        L∞ in the two-landmark heat-kernel-map space, with the HKS block
        ``t_j k_{t_j}(x, x)`` appended when ``hks``.
@@ -326,33 +363,33 @@ def match(
         resolve_flips=bool(resolve_flips), landmarks_given=not auto,
     )
     cands = np.zeros(0, dtype=CANDIDATE_DTYPE)
+    sols = np.zeros(0, dtype=SOLUTION_DTYPE)
     ratio = float("nan")
     orient = _Orientation(src, tgt)
     if auto:
-        chosen, energy, cands, ratio, orientation = _search(
+        chosen, energy, cands, sols, ratio = _search(
             pb, prog, threads=threads, seed=int(seed), n_sample=n_sample, n_rescore=n_rescore,
             n_second=n_second, max_features=max_features, resolve_flips=resolve_flips,
-            exclude_identity=exclude_identity, orient=orient,
+            exclude_identity=exclude_identity, orient=orient, hks=bool(hks),
         )
     else:
         chosen = lm_user
         with prog.stage("energy"):
             energy = float(pb.energies(chosen[None], None, threads)[0])
-        orientation = float("nan")
     with prog.stage("propagation"):
         img, dist = pb.propagate(chosen, bool(hks), None if pb.s_full else pb.s_ids, threads)
         full_map = np.full(src.n_vertices, -1, dtype=np.int64)
         full_dist = np.full(src.n_vertices, np.inf)
         full_map[pb.s_ids] = img
         full_dist[pb.s_ids] = dist
-        orientation = orient.score(full_map[orient.samples])
+        orientation = orient.score(full_map[orient.query])
     prog.close()
     timings = dict(prog.timings)
     timings["total"] = time.perf_counter() - t_start
     return Match(
         map=full_map, distance=full_dist, landmarks=np.asarray(chosen, dtype=np.int64),
         energy=float(energy), candidates=cands, runner_up_ratio=float(ratio),
-        orientation=float(orientation), times=pb.times, timings=timings, params=params,
+        orientation=float(orientation), solutions=sols, times=pb.times, timings=timings, params=params,
     )
 
 
@@ -369,7 +406,8 @@ def _search(
     resolve_flips: bool,
     exclude_identity: bool,
     orient: _Orientation,
-) -> tuple[np.ndarray, float, np.ndarray, float, float]:
+    hks: bool,
+) -> tuple[np.ndarray, float, np.ndarray, np.ndarray, float]:
     src, tgt = pb.src, pb.tgt
     with prog.stage("features"):
         P = features(src, k=pb.ss, max_features=max_features)
@@ -415,26 +453,32 @@ def _search(
         images = []
         scores = np.empty(len(combos_a))
         for r, c in enumerate(combos_a):
-            img, _ = pb.propagate(c, False, orient.samples, threads)
+            img, _ = pb.propagate(c, hks, orient.query, threads)
             images.append(img)
             scores[r] = orient.score(img)
         images_a = np.asarray(images)
         if exclude_identity:
-            same = np.mean(images_a == orient.samples[None, :], axis=1)
+            same = np.mean(images_a == orient.query[None, :], axis=1)
             keep = same < 0.5
             if np.any(keep):
                 e2 = np.where(keep, e2, np.inf)
         rank = np.lexsort((np.arange(len(e2)), e2))
         best = rank[0]
-        if resolve_flips:
-            good = [r for r in rank if scores[r] > 0 and np.isfinite(e2[r])]
+        if resolve_flips and np.max(scores) > 0:
+            # orientation-preserving: at least half as consistent as the most consistent
+            bar = ORIENTATION_BAR * float(np.max(scores))
+            good = [r for r in rank if scores[r] >= bar and np.isfinite(e2[r])]
             if good:
                 best = good[0]
         Vt = pb.tgt.V_normalized
         sep = np.linalg.norm(Vt[images_a] - Vt[images_a[best]][None], axis=2).mean(axis=1)
         others = [r for r in rank if r != best and sep[r] > DIFFERENT_SOLUTION and np.isfinite(e2[r])]
         ratio = float(e2[others[0]] / e2[best]) if others and e2[best] > 0 else float("nan")
-    return combos_a[best], float(e2[best]), cands, ratio, float(scores[best])
+        sols = np.zeros(len(rank), dtype=SOLUTION_DTYPE)
+        sols["landmarks"] = combos_a[rank]
+        sols["energy"] = e2[rank]
+        sols["orientation"] = scores[rank]
+    return combos_a[best], float(e2[best]), cands, sols, ratio
 
 
 def symmetry(shape: Any, **options: Any) -> Match:
