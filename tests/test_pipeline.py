@@ -1,0 +1,132 @@
+"""The matching pipeline end to end: permuted copies, invariances, threads, landmarks, symmetry."""
+
+from __future__ import annotations
+
+import hkmatch
+import numpy as np
+import pytest
+from conftest import K_FIGURE, permuted_copy, random_rotation
+from hkmatch import InputError, Match, Shape
+from scipy.spatial import cKDTree
+
+
+def test_permuted_copy_is_recovered(figure_match, figure_permuted):
+    _, truth = figure_permuted
+    assert np.mean(figure_match.map == truth) >= 0.99
+    assert figure_match.orientation > 0.5
+
+
+def test_match_fields(figure_match, figure_source, figure_permuted):
+    m = figure_match
+    n = figure_source.n_vertices
+    assert isinstance(m, Match)
+    assert m.map.shape == (n,) and m.map.dtype == np.int64
+    assert m.map.min() >= 0 and m.map.max() < figure_permuted[0].n_vertices
+    assert m.distance.shape == (n,) and m.distance.dtype == np.float64
+    assert np.all(np.isfinite(m.distance)) and np.all(m.distance >= 0)
+    assert m.landmarks.dtype == np.int64 and m.landmarks.ndim == 2 and m.landmarks.shape[1] == 2
+    assert 1 <= len(m.landmarks) <= 2
+    assert isinstance(m.energy, float) and np.isfinite(m.energy) and m.energy >= 0
+    c = m.candidates
+    assert c.dtype.names == ("p", "q", "energy")
+    assert c["p"].dtype == np.int64 and c["q"].dtype == np.int64
+    assert len(c) > 1 and np.all(np.diff(c["energy"]) >= 0)
+    assert np.isfinite(m.runner_up_ratio) and m.runner_up_ratio > 0
+    assert -1.0 <= m.orientation <= 1.0
+    assert m.times.shape == (16,) and np.all(np.diff(m.times) > 0)
+    np.testing.assert_allclose(m.times, hkmatch.default_times(figure_source.spectrum(K_FIGURE), 16))
+    for stage in ("spectrum", "features", "landmark search", "propagation", "total"):
+        assert stage in m.timings and m.timings[stage] >= 0
+    assert m.params["k"] == K_FIGURE and m.params["landmarks_given"] is False
+    with pytest.raises(AttributeError):
+        m.energy = 0.0  # frozen
+    assert "Match(n_source=" in repr(m)
+
+
+def test_similarity_of_target_changes_nothing(figure_match, figure_source, figure_permuted):
+    tgt, _ = figure_permuted
+    R = random_rotation(3)
+    moved = Shape(2.5 * tgt.V @ R.T + np.array([1.0, -4.0, 0.5]), tgt.F)
+    m = hkmatch.match(figure_source, moved, k=K_FIGURE)
+    np.testing.assert_array_equal(m.landmarks, figure_match.landmarks)
+    np.testing.assert_array_equal(m.map, figure_match.map)
+
+
+def test_threads_do_not_change_the_result(figure_match, figure_source, figure_permuted):
+    tgt, _ = figure_permuted
+    m1 = hkmatch.match(figure_source, tgt, k=K_FIGURE, threads=1)
+    m2 = hkmatch.match(figure_source, tgt, k=K_FIGURE, threads=2)
+    np.testing.assert_array_equal(m1.map, m2.map)
+    np.testing.assert_array_equal(m1.map, figure_match.map)
+    np.testing.assert_array_equal(m1.distance, m2.distance)
+    np.testing.assert_array_equal(m1.candidates, m2.candidates)
+    assert m1.energy == m2.energy
+
+
+def test_given_landmarks(figure_source, figure_permuted):
+    tgt, truth = figure_permuted
+    p = 123
+    m = hkmatch.match(figure_source, tgt, k=K_FIGURE, landmarks=[(p, int(truth[p]))])
+    np.testing.assert_array_equal(m.landmarks, [[p, truth[p]]])
+    assert m.landmarks.dtype == np.int64
+    assert m.map[p] == truth[p]
+    assert len(m.candidates) == 0 and m.candidates.dtype.names == ("p", "q", "energy")
+    assert np.isnan(m.runner_up_ratio)
+    assert m.params["landmarks_given"] is True
+    assert np.isfinite(m.energy)
+    # a single flat pair is accepted as well, and two pairs work
+    m1 = hkmatch.match(figure_source, tgt, k=K_FIGURE, landmarks=(p, int(truth[p])))
+    np.testing.assert_array_equal(m1.map, m.map)
+    p2 = 1500
+    m2 = hkmatch.match(figure_source, tgt, k=K_FIGURE, landmarks=[(p, truth[p]), (p2, truth[p2])])
+    np.testing.assert_array_equal(m2.landmarks, [[p, truth[p]], [p2, truth[p2]]])
+    assert np.mean(m2.map == truth) >= 0.99
+
+
+def test_bad_options(figure_source, figure_permuted):
+    tgt, _ = figure_permuted
+    with pytest.raises(InputError, match=r"`threads` must be an integer >= 1"):
+        hkmatch.match(figure_source, tgt, k=K_FIGURE, threads=0)
+    with pytest.raises(InputError, match=r"`n_times` must be an integer >= 1"):
+        hkmatch.match(figure_source, tgt, k=K_FIGURE, n_times=0)
+    with pytest.raises(InputError, match=r"`times` must be"):
+        hkmatch.match(figure_source, tgt, k=K_FIGURE, times=[0.1, -1.0])
+    with pytest.raises(InputError, match=r"`source` must be a path"):
+        hkmatch.match(None, tgt)
+
+
+def test_demo_pair_geodesic_error(figure_pair, figure_source, figure_target):
+    m = hkmatch.match(figure_source, figure_target, k=K_FIGURE)
+    err = hkmatch.geodesic_error(figure_target, m.map, figure_pair.truth)
+    assert err.shape == (figure_source.n_vertices,)
+    assert float(np.mean(err)) < 0.05
+    assert np.mean(err <= 0.05) > 0.8
+    assert m.orientation > 0
+
+
+def test_symmetry_is_the_mirror(mirror_shape):
+    m = hkmatch.symmetry(mirror_shape, k=30)
+    V = mirror_shape.V
+    n = len(V)
+    ident = np.arange(n)
+    assert np.mean(m.map == ident) < 0.2  # not the identity
+    reflected = V * np.array([-1.0, 1.0, 1.0])
+    _, mirror = cKDTree(V).query(reflected)
+    assert np.mean(m.map == mirror) >= 0.8
+    close = np.linalg.norm(V[m.map] - reflected, axis=1) < 0.02 * np.sqrt(mirror_shape.area)
+    assert np.mean(close) >= 0.8
+    assert m.orientation < 0
+    assert all(p != q for p, q in m.landmarks.tolist())
+    with pytest.raises(InputError, match=r"`landmarks` cannot be given to symmetry"):
+        hkmatch.symmetry(mirror_shape, k=30, landmarks=[(0, 1)])
+
+
+@pytest.mark.data
+def test_permuted_real_mesh_is_recovered(data_dir):
+    path = data_dir / "tosca_r" / "meshes" / "cat0.off"
+    if not path.exists():
+        pytest.skip(f"{path} absent")
+    src = Shape.load(path)
+    V2, F2, truth = permuted_copy(src.V, src.F, seed=11)
+    m = hkmatch.match(src, Shape(V2, F2), k=K_FIGURE)
+    assert np.mean(m.map == truth) >= 0.99
