@@ -210,7 +210,12 @@ def _degenerate_variants():
 def test_zero_area_triangles(variant):
     V, F = _degenerate_variants()[variant]
     clean = Shape(*icosphere(2)).spectrum(10)
-    s = Shape(V, F)
+    if variant == "repeated-id":
+        s = Shape(V, F)
+    else:  # the extra vertex is used only by the flat triangle: it carries no mass
+        with pytest.warns(ShapeWarning, match=r"1 vertices are referenced by no triangle of non-zero"):
+            s = Shape(V, F)
+        assert not s.referenced[-1] and s.referenced[:-1].all()
     with pytest.warns(ShapeWarning, match=r"1 zero-area triangles"):
         L, M = s.laplacian()
     assert np.all(np.isfinite(L.data)) and np.all(np.isfinite(M.diagonal()))

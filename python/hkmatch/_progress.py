@@ -5,8 +5,9 @@ from __future__ import annotations
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from contextlib import contextmanager
-from typing import IO, Iterator
+from typing import IO
 
 __all__ = ["Progress"]
 
@@ -29,7 +30,12 @@ class Progress:
     """
 
     def __init__(
-        self, stages: int, *, enabled: bool = True, delay: float = 1.0, stream: IO[str] | None = None
+        self,
+        stages: int,
+        *,
+        enabled: bool = True,
+        delay: float = 1.0,
+        stream: IO[str] | None = None,
     ) -> None:
         self.stages = max(int(stages), 1)
         self.enabled = enabled

@@ -10,8 +10,9 @@ import sys
 import tempfile
 import time
 import warnings
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -93,8 +94,13 @@ def _cmd_match(args: argparse.Namespace) -> int:
     src = Shape.load(args.source)
     tgt = Shape.load(args.target)
     m = match(
-        src, tgt, k=args.k, n_times=args.times, landmarks=args.landmark or None,
-        threads=args.threads, progress=not args.quiet,
+        src,
+        tgt,
+        k=args.k,
+        n_times=args.times,
+        landmarks=args.landmark or None,
+        threads=args.threads,
+        progress=not args.quiet,
     )
     if args.json:
         rep = _report(m, args, {"source": str(args.source), "target": str(args.target)})
@@ -145,9 +151,14 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     print(f"  geodesic error<=0.01 {np.mean(err <= 0.01):7.1%}")
     print(f"  geodesic error<=0.05 {np.mean(err <= 0.05):7.1%}")
     print(f"  mean geodesic error  {float(np.mean(err)):.4f}   (units of sqrt(area))")
-    print("  timings (s):  " + "  ".join(
-        [f"generate {gen:.2f}"] + [f"{k} {v:.2f}" for k, v in m.timings.items()] + [f"evaluate {ev:.2f}"]
-    ))
+    print(
+        "  timings (s):  "
+        + "  ".join(
+            [f"generate {gen:.2f}"]
+            + [f"{k} {v:.2f}" for k, v in m.timings.items()]
+            + [f"evaluate {ev:.2f}"]
+        )
+    )
     return 0
 
 
@@ -160,7 +171,7 @@ def _common(p: argparse.ArgumentParser) -> None:
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> Any:  # usage errors exit 2 with one line
-        self.exit(2, f"{self.prog}: error: {message}\n")
+        self.exit(2, f"hkmatch: error: {message}\n")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -175,8 +186,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("source", type=Path)
     p.add_argument("target", type=Path)
     p.add_argument("-o", "--output", required=True, type=Path, help="map file (.npy or text)")
-    p.add_argument("--landmark", action="append", type=_landmark, metavar="P:Q",
-                   help="a known correspondence (repeatable); skips the search")
+    p.add_argument(
+        "--landmark",
+        action="append",
+        type=_landmark,
+        metavar="P:Q",
+        help="a known correspondence (repeatable); skips the search",
+    )
     p.add_argument("--json", type=Path, help="write a JSON report here")
     _common(p)
     p.set_defaults(func=_cmd_match)

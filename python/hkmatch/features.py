@@ -40,7 +40,11 @@ def two_ring(shape: Shape) -> sp.csr_matrix:
 
 
 def features(
-    shape: Any, *, k: int | Spectrum = 100, time: float | None = None, max_features: int | None = None
+    shape: Any,
+    *,
+    k: int | Spectrum = 100,
+    time: float | None = None,
+    max_features: int | None = None,
 ) -> np.ndarray:
     """Vertices whose HKS at a large time exceeds that of every vertex of their 2-ring.
 

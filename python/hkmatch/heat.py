@@ -144,4 +144,6 @@ def heat_kernel_map(
     sh, spec = _spectrum(shape, k)
     lm = _check_ids(landmarks, sh.n_vertices, "landmarks")
     t = _check_times(times)
-    return _core.heat_kernel_map(spec.evecs, spec.evals, t, lm, hks=hks, threads=threads)
+    evecs = np.ascontiguousarray(spec.evecs, dtype=np.float64)
+    evals = np.ascontiguousarray(spec.evals, dtype=np.float64)
+    return _core.heat_kernel_map(evecs, evals, t, lm, hks=hks, threads=threads)

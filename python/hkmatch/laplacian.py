@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-__all__ = ["cotangent_laplacian", "face_areas", "mass_matrix"]
+__all__ = ["cotangent_laplacian", "degenerate_faces", "face_areas", "mass_matrix"]
 
 
 def face_areas(V: np.ndarray, F: np.ndarray) -> np.ndarray:
@@ -28,6 +28,27 @@ def face_areas(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     return 0.5 * np.linalg.norm(np.cross(e1, e2), axis=1)
 
 
+def degenerate_faces(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """Triangles whose area is negligible against their squared longest edge.
+
+    Parameters
+    ----------
+    V : (n, 3) float64
+    F : (m, 3) int64
+
+    Returns
+    -------
+    (m,) bool
+        True for zero-area (collinear or coincident) triangles.
+    """
+    double_area = 2.0 * face_areas(V, F)
+    edges_sq = [
+        np.sum((V[F[:, (c + 2) % 3]] - V[F[:, (c + 1) % 3]]) ** 2, axis=1) for c in range(3)
+    ]
+    longest_sq = np.maximum.reduce(edges_sq)
+    return ~(double_area > 1e-12 * longest_sq) | (longest_sq == 0)
+
+
 def _cotangents(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, int]:
     """Cotangent of the angle at each corner, (m, 3); degenerate corners give 0.
 
@@ -35,10 +56,7 @@ def _cotangents(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, int]:
     """
     cots = np.zeros((F.shape[0], 3))
     double_area = 2.0 * face_areas(V, F)
-    # degenerate: area negligible against the squared longest edge (or all edges zero)
-    edges_sq = [np.sum((V[F[:, (c + 2) % 3]] - V[F[:, (c + 1) % 3]]) ** 2, axis=1) for c in range(3)]
-    longest_sq = np.maximum.reduce(edges_sq)
-    degenerate = ~(double_area > 1e-12 * longest_sq) | (longest_sq == 0)
+    degenerate = degenerate_faces(V, F)
     ok = ~degenerate
     for c in range(3):
         a = V[F[:, (c + 1) % 3]] - V[F[:, c]]

@@ -121,15 +121,23 @@ class _Problem:
             self.times = default_times(self.ss, n_times)
         else:
             self.times = np.ascontiguousarray(times, dtype=np.float64).reshape(-1)
-            if self.times.size == 0 or not np.all(np.isfinite(self.times)) or np.any(self.times <= 0):
+            if (
+                self.times.size == 0
+                or not np.all(np.isfinite(self.times))
+                or np.any(self.times <= 0)
+            ):
                 raise InputError("`times` must be a non-empty array of positive finite numbers")
         # compact ids: only vertices some triangle uses take part
         self.s_ids = np.flatnonzero(src.referenced)
         self.t_ids = np.flatnonzero(tgt.referenced)
         self.s_full = len(self.s_ids) == src.n_vertices
         self.t_full = len(self.t_ids) == tgt.n_vertices
-        self.s_evecs = self.ss.evecs if self.s_full else np.ascontiguousarray(self.ss.evecs[self.s_ids])
-        self.t_evecs = self.ts.evecs if self.t_full else np.ascontiguousarray(self.ts.evecs[self.t_ids])
+        self.s_evecs = (
+            self.ss.evecs if self.s_full else np.ascontiguousarray(self.ss.evecs[self.s_ids])
+        )
+        self.t_evecs = (
+            self.ts.evecs if self.t_full else np.ascontiguousarray(self.ts.evecs[self.t_ids])
+        )
         self.s_pos = np.full(src.n_vertices, -1, dtype=np.int64)
         self.s_pos[self.s_ids] = np.arange(len(self.s_ids))
         self.t_pos = np.full(tgt.n_vertices, -1, dtype=np.int64)
@@ -142,13 +150,22 @@ class _Problem:
         out[..., 1] = self.t_pos[lm[..., 1]]
         return np.ascontiguousarray(out, dtype=np.int64)
 
-    def energies(self, cands: np.ndarray, sample: np.ndarray | None, threads: int | None) -> np.ndarray:
+    def energies(
+        self, cands: np.ndarray, sample: np.ndarray | None, threads: int | None
+    ) -> np.ndarray:
         from . import _core
 
         s = None if sample is None else np.ascontiguousarray(self.s_pos[sample])
         return _core.landmark_energies(
-            self.s_evecs, self.ss.evals, self.t_evecs, self.ts.evals, self.times,
-            self.compact(cands), s, hks=False, threads=threads,
+            self.s_evecs,
+            self.ss.evals,
+            self.t_evecs,
+            self.ts.evals,
+            self.times,
+            self.compact(cands),
+            s,
+            hks=False,
+            threads=threads,
         )
 
     def propagate(
@@ -159,8 +176,15 @@ class _Problem:
 
         q = None if query is None else np.ascontiguousarray(self.s_pos[query])
         idx, dist = _core.propagate(
-            self.s_evecs, self.ss.evals, self.t_evecs, self.ts.evals, self.times,
-            self.compact(lm), hks=hks, query=q, threads=threads,
+            self.s_evecs,
+            self.ss.evals,
+            self.t_evecs,
+            self.ts.evals,
+            self.times,
+            self.compact(lm),
+            hks=hks,
+            query=q,
+            threads=threads,
         )
         return self.t_ids[idx], dist
 
@@ -358,9 +382,16 @@ def match(
     with prog.stage("spectrum"):
         pb = _Problem(src, tgt, k, n_times, times)
     params = dict(
-        k=k, n_times=len(pb.times), hks=bool(hks), seed=int(seed), n_sample=n_sample,
-        n_rescore=n_rescore, n_second=n_second, max_features=max_features,
-        resolve_flips=bool(resolve_flips), landmarks_given=not auto,
+        k=k,
+        n_times=len(pb.times),
+        hks=bool(hks),
+        seed=int(seed),
+        n_sample=n_sample,
+        n_rescore=n_rescore,
+        n_second=n_second,
+        max_features=max_features,
+        resolve_flips=bool(resolve_flips),
+        landmarks_given=not auto,
     )
     cands = np.zeros(0, dtype=CANDIDATE_DTYPE)
     sols = np.zeros(0, dtype=SOLUTION_DTYPE)
@@ -368,9 +399,18 @@ def match(
     orient = _Orientation(src, tgt)
     if auto:
         chosen, energy, cands, sols, ratio = _search(
-            pb, prog, threads=threads, seed=int(seed), n_sample=n_sample, n_rescore=n_rescore,
-            n_second=n_second, max_features=max_features, resolve_flips=resolve_flips,
-            exclude_identity=exclude_identity, orient=orient, hks=bool(hks),
+            pb,
+            prog,
+            threads=threads,
+            seed=int(seed),
+            n_sample=n_sample,
+            n_rescore=n_rescore,
+            n_second=n_second,
+            max_features=max_features,
+            resolve_flips=resolve_flips,
+            exclude_identity=exclude_identity,
+            orient=orient,
+            hks=bool(hks),
         )
     else:
         chosen = lm_user
@@ -387,9 +427,17 @@ def match(
     timings = dict(prog.timings)
     timings["total"] = time.perf_counter() - t_start
     return Match(
-        map=full_map, distance=full_dist, landmarks=np.asarray(chosen, dtype=np.int64),
-        energy=float(energy), candidates=cands, runner_up_ratio=float(ratio),
-        orientation=float(orientation), solutions=sols, times=pb.times, timings=timings, params=params,
+        map=full_map,
+        distance=full_dist,
+        landmarks=np.asarray(chosen, dtype=np.int64),
+        energy=float(energy),
+        candidates=cands,
+        runner_up_ratio=float(ratio),
+        orientation=float(orientation),
+        solutions=sols,
+        times=pb.times,
+        timings=timings,
+        params=params,
     )
 
 
@@ -444,7 +492,9 @@ def _search(
             if p2 < 0:
                 combos.append([[p1, q1], [p1, q1]])
                 continue
-            q2s = sorted((q for q in Q.tolist() if q != q1), key=lambda q: (e1_of.get((p2, q), np.inf), q))
+            q2s = sorted(
+                (q for q in Q.tolist() if q != q1), key=lambda q: (e1_of.get((p2, q), np.inf), q)
+            )
             for q2 in q2s[:n_second]:
                 combos.append([[p1, q1], [p2, q2]])
         combos_a = np.asarray(combos, dtype=np.int64)
@@ -472,7 +522,9 @@ def _search(
                 best = good[0]
         Vt = pb.tgt.V_normalized
         sep = np.linalg.norm(Vt[images_a] - Vt[images_a[best]][None], axis=2).mean(axis=1)
-        others = [r for r in rank if r != best and sep[r] > DIFFERENT_SOLUTION and np.isfinite(e2[r])]
+        others = [
+            r for r in rank if r != best and sep[r] > DIFFERENT_SOLUTION and np.isfinite(e2[r])
+        ]
         ratio = float(e2[others[0]] / e2[best]) if others and e2[best] > 0 else float("nan")
         sols = np.zeros(len(rank), dtype=SOLUTION_DTYPE)
         sols["landmarks"] = combos_a[rank]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import re
 import tempfile
 import warnings
 from dataclasses import dataclass
@@ -16,14 +17,14 @@ import scipy.sparse as sp
 import scipy.sparse.csgraph as csgraph
 import scipy.sparse.linalg as spla
 
-from .laplacian import cotangent_laplacian, face_areas, mass_matrix
+from .laplacian import cotangent_laplacian, degenerate_faces, face_areas, mass_matrix
 
 __all__ = ["InputError", "Shape", "ShapeWarning", "Spectrum", "as_shape"]
 
 #: bump when the spectrum computation changes, so stale cache files are not reused
 _CACHE_VERSION = "1"
 #: below this many vertices the generalised eigenproblem is solved densely
-_DENSE_LIMIT = 1200
+_DENSE_LIMIT = 300
 _SUFFIXES = {".off", ".ply", ".obj", ".stl"}
 
 
@@ -69,16 +70,15 @@ class Spectrum:
 def _check_arrays(V: Any, F: Any, name: str) -> tuple[np.ndarray, np.ndarray]:
     V = np.asarray(V)
     F = np.asarray(F)
+    if V.size == 0 or F.size == 0:
+        raise InputError(
+            f"{name}: the mesh is empty ({V.shape[0] if V.ndim else 0} vertices, "
+            f"{F.shape[0] if F.ndim else 0} faces)"
+        )
     if V.ndim != 2 or V.shape[1] != 3:
         raise InputError(f"{name}: `V` must have shape (n, 3), got {V.shape}")
     if F.ndim != 2 or F.shape[1] != 3:
-        raise InputError(
-            f"{name}: `F` must have shape (m, 3) (triangles only), got {F.shape}"
-        )
-    if V.shape[0] == 0 or F.shape[0] == 0:
-        raise InputError(
-            f"{name}: the mesh is empty ({V.shape[0]} vertices, {F.shape[0]} faces)"
-        )
+        raise InputError(f"{name}: `F` must have shape (m, 3) (triangles only), got {F.shape}")
     if not np.issubdtype(V.dtype, np.number) or np.iscomplexobj(V):
         raise InputError(f"{name}: `V` must be real numbers, got dtype {V.dtype}")
     V = np.ascontiguousarray(V, dtype=np.float64)
@@ -86,7 +86,11 @@ def _check_arrays(V: Any, F: Any, name: str) -> tuple[np.ndarray, np.ndarray]:
         bad = int(np.flatnonzero(~np.all(np.isfinite(V), axis=1))[0])
         raise InputError(f"{name}: `V` has non-finite coordinates (first at vertex {bad})")
     if not np.issubdtype(F.dtype, np.integer):
-        if np.issubdtype(F.dtype, np.floating) and np.all(np.isfinite(F)) and np.all(F == np.round(F)):
+        if (
+            np.issubdtype(F.dtype, np.floating)
+            and np.all(np.isfinite(F))
+            and np.all(F == np.round(F))
+        ):
             F = F.astype(np.int64)
         else:
             raise InputError(f"{name}: `F` must hold integer vertex ids, got dtype {F.dtype}")
@@ -115,6 +119,9 @@ class Shape:
     cache_dir : str or Path, optional
         Where spectra are cached on disk (default: the ``HKMATCH_CACHE``
         environment variable; no disk cache when unset).
+    label : str, optional
+        How error messages and warnings name the shape (default: ``name``; the
+        file path for :meth:`load`).
 
     Notes
     -----
@@ -132,8 +139,10 @@ class Shape:
         *,
         name: str | None = None,
         cache_dir: str | os.PathLike[str] | None = None,
+        label: str | None = None,
     ) -> None:
-        label = name or "shape"
+        label = label or name or "shape"
+        self._label = label
         self.V, self.F = _check_arrays(V, F, label)
         self.name = name
         self.path: Path | None = None
@@ -144,13 +153,15 @@ class Shape:
         self.area = float(areas.sum())
         if not self.area > 0:
             raise InputError(f"{label}: the mesh has zero total area")
+        # vertices that only zero-area triangles use carry no mass: treat them as unused
         referenced = np.zeros(self.n_vertices, dtype=bool)
-        referenced[self.F.ravel()] = True
+        referenced[self.F[~degenerate_faces(self.V, self.F)].ravel()] = True
         self.referenced = referenced
         n_unref = int(self.n_vertices - referenced.sum())
         if n_unref:
             warnings.warn(
-                f"{label}: {n_unref} vertices are referenced by no triangle; they get no "
+                f"{label}: {n_unref} vertices are referenced by no triangle of non-zero area; "
+                "they get no "
                 "heat-kernel coordinates and are mapped to -1 (source) / never chosen (target)",
                 ShapeWarning,
                 stacklevel=2,
@@ -180,8 +191,25 @@ class Shape:
             raise InputError(f"{p}: cannot be read as a mesh ({exc})") from None
         if not isinstance(mesh, trimesh.Trimesh):
             raise InputError(f"{p}: does not contain a triangle mesh")
+        V = np.asarray(mesh.vertices)
+        F = np.asarray(mesh.faces)
+        declared = _declared_faces(p)
+        if declared is not None and F.ndim == 2 and len(F) != declared:
+            raise InputError(
+                f"{p}: has non-triangular faces ({declared} faces declared, {len(F)} triangles "
+                "after splitting); triangulate the mesh first"
+            )
+        if p.suffix.lower() == ".stl" and len(V):
+            # STL stores a triangle soup: share coincident corners, in order of appearance
+            _, first, inverse = np.unique(V, axis=0, return_index=True, return_inverse=True)
+            order = np.argsort(first, kind="stable")
+            rank = np.empty_like(order)
+            rank[order] = np.arange(len(order))
+            V = V[first[order]]
+            F = rank[inverse.reshape(-1)][F]
         kwargs.setdefault("name", p.stem)
-        shape = cls(mesh.vertices, mesh.faces, **kwargs)
+        kwargs.setdefault("label", str(p))
+        shape = cls(V, F, **kwargs)
         shape.path = p
         return shape
 
@@ -254,8 +282,7 @@ class Shape:
             L, n_bad = cotangent_laplacian(Vn, self.F)
             if n_bad:
                 warnings.warn(
-                    f"{self.name or 'shape'}: {n_bad} zero-area triangles were skipped in "
-                    "the Laplacian",
+                    f"{self._label}: {n_bad} zero-area triangles were skipped in the Laplacian",
                     ShapeWarning,
                     stacklevel=2,
                 )
@@ -271,7 +298,9 @@ class Shape:
         h.update(self.F.tobytes())
         return h.hexdigest()[:32]
 
-    def spectrum(self, k: int = 100, *, cache_dir: str | os.PathLike[str] | None = None) -> Spectrum:
+    def spectrum(
+        self, k: int = 100, *, cache_dir: str | os.PathLike[str] | None = None
+    ) -> Spectrum:
         """The ``k`` smallest eigenpairs of the cotangent Laplacian, cached.
 
         Parameters
@@ -293,7 +322,9 @@ class Shape:
             return self._spectra[k]
         for kk, s in self._spectra.items():  # a larger cached spectrum serves a smaller k
             if kk > k:
-                spec = Spectrum(s.evals[:k].copy(), np.ascontiguousarray(s.evecs[:, :k]), min(s.n_zero, k))
+                spec = Spectrum(
+                    s.evals[:k].copy(), np.ascontiguousarray(s.evecs[:, :k]), min(s.n_zero, k)
+                )
                 self._spectra[k] = spec
                 return spec
         directory = cache_dir or self.cache_dir or os.environ.get("HKMATCH_CACHE") or None
@@ -332,7 +363,7 @@ class Shape:
         n_comp = int(np.unique(self.components()[ref]).size)
         if n_comp > 1:
             warnings.warn(
-                f"{self.name or 'shape'}: the mesh has {n_comp} connected components; heat "
+                f"{self._label}: the mesh has {n_comp} connected components; heat "
                 "does not cross components, so a component without a landmark is matched "
                 "by its heat kernel signature alone",
                 ShapeWarning,
@@ -344,6 +375,31 @@ class Shape:
         return Spectrum(evals, np.ascontiguousarray(evecs), n_zero)
 
 
+def _declared_faces(path: Path) -> int | None:
+    """Number of faces a file declares (OFF, PLY headers; OBJ face lines), if known."""
+    suffix = path.suffix.lower()
+    try:
+        if suffix == ".obj":
+            data = path.read_bytes()
+            return len(re.findall(rb"(?m)^[ \t]*f[ \t]", data))
+        with open(path, "rb") as fh:
+            head = fh.read(4096).decode("latin-1")
+    except OSError:
+        return None
+    if suffix == ".off":
+        tokens = [t for line in head.splitlines() for t in line.split("#", 1)[0].split()]
+        if tokens and tokens[0].upper().endswith("OFF"):
+            tokens = tokens[1:]
+        try:
+            return int(tokens[1])
+        except (IndexError, ValueError):
+            return None
+    if suffix == ".ply":
+        m = re.search(r"(?m)^element\s+face\s+(\d+)", head)
+        return int(m.group(1)) if m else None
+    return None
+
+
 def _check_k(k: Any, shape: Shape) -> int:
     if isinstance(k, bool) or not isinstance(k, (int, np.integer)):
         raise InputError(f"`k` must be an integer, got {k!r}")
@@ -353,7 +409,7 @@ def _check_k(k: Any, shape: Shape) -> int:
         raise InputError(f"`k` must be at least 2, got {k}")
     if k >= n_ref:
         raise InputError(
-            f"`k`={k} is too large for {shape.name or 'the shape'}: it must be smaller than "
+            f"`k`={k} is too large for {shape._label}: it must be smaller than "
             f"the number of (referenced) vertices, {n_ref}"
         )
     return k
@@ -419,7 +475,6 @@ def as_shape(obj: Any, name: str = "shape", **kwargs: Any) -> Shape:
         f"`{name}` must be a path, a trimesh.Trimesh, a (V, F) pair or an hkmatch.Shape, "
         f"got {type(obj).__name__}"
     )
-
 
 
 def outward_normals(shape: Shape) -> np.ndarray:
