@@ -210,12 +210,9 @@ def build_parser() -> argparse.ArgumentParser:
     _common(p)
     p.set_defaults(func=_cmd_demo)
 
-    try:
-        from . import bench
-    except ImportError:  # pragma: no cover - bench is part of the package
-        bench = None
-    if bench is not None:
-        bench.add_parser(sub)
+    from . import bench
+
+    bench.add_parser(sub)
     return ap
 
 

@@ -291,7 +291,7 @@ def _frames(d: _Design, bends: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, n
         R[prev + 1 : i + 1] = cur
         cur = cur @ steps[i]
         R[i + 1] = cur
-        prev = i + 1
+        prev = int(i) + 1
     R[prev + 1 :] = cur
     # centreline: midpoint rule with the frame at the middle of each step
     half = R[:-1] @ step(grid[:-1], np.full(_N_STEPS, 0.5 * h))
@@ -418,9 +418,11 @@ def _triangulate(
         local = ev_vertex - start[ring_of]
         ev_key = np.where(local == 0, key + 1.0, key)
         parts = []
-        for side, rings_sel in ((0, ev_ring < n_rings - 1), (1, ev_ring > 0)):
-            pair = ev_ring[rings_sel] - side
-            parts.append((pair, ev_key[rings_sel], np.full(pair.shape, side), local[rings_sel]))
+        for side_id, rings_sel in ((0, ev_ring < n_rings - 1), (1, ev_ring > 0)):
+            pair_of = ev_ring[rings_sel] - side_id
+            parts.append(
+                (pair_of, ev_key[rings_sel], np.full(pair_of.shape, side_id), local[rings_sel])
+            )
         pair = np.concatenate([p[0] for p in parts])
         kk = np.concatenate([p[1] for p in parts])
         side = np.concatenate([p[2] for p in parts])

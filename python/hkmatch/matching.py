@@ -413,6 +413,7 @@ def match(
             hks=bool(hks),
         )
     else:
+        assert lm_user is not None
         chosen = lm_user
         with prog.stage("energy"):
             energy = float(pb.energies(chosen[None], None, threads)[0])

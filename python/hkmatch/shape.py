@@ -329,11 +329,13 @@ class Shape:
                 return spec
         directory = cache_dir or self.cache_dir or os.environ.get("HKMATCH_CACHE") or None
         path = Path(directory) / f"spectrum-{self._cache_key(k)}.npz" if directory else None
-        spec = _read_cache(path, self) if path is not None else None
-        if spec is None:
+        cached = _read_cache(path, self) if path is not None else None
+        if cached is None:
             spec = self._compute_spectrum(k)
             if path is not None:
                 _write_cache(path, spec)
+        else:
+            spec = cached
         self._spectra[k] = spec
         return spec
 
