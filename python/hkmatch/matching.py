@@ -346,7 +346,7 @@ def match(
 
     t_start = time.perf_counter()
     auto = landmarks is None
-    prog = Progress(7 if auto else 3, enabled=progress)
+    prog = Progress(8 if auto else 4, enabled=progress)
     threads = _threads(threads)
     k = _int_option(k, "k", 2)
     n_times = _int_option(n_times, "n_times", 1)
@@ -396,7 +396,8 @@ def match(
     cands = np.zeros(0, dtype=CANDIDATE_DTYPE)
     sols = np.zeros(0, dtype=SOLUTION_DTYPE)
     ratio = float("nan")
-    orient = _Orientation(src, tgt)
+    with prog.stage("orientation setup"):
+        orient = _Orientation(src, tgt)
     if auto:
         chosen, energy, cands, sols, ratio = _search(
             pb,

@@ -443,6 +443,7 @@ def _write_cache(path: Path, spec: Spectrum) -> None:
     try:
         with os.fdopen(fd, "wb") as fh:
             np.savez(fh, evals=spec.evals, evecs=spec.evecs, n_zero=np.int64(spec.n_zero))
+        os.chmod(tmp, 0o644)  # mkstemp creates 0600; a shared cache must be readable
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
