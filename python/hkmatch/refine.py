@@ -1,0 +1,292 @@
+"""Accuracy refinement of a vertex map by spectral upsampling (ZoomOut).
+
+After Melzi, Ren, Rodolà, Sharma, Wonka and Ovsjanikov, "ZoomOut: Spectral
+Upsampling for Efficient Shape Correspondence" (SIGGRAPH Asia 2019).  A pointwise
+map ``T`` (source vertex -> target vertex) and the M-orthonormal Laplace
+eigenvectors ``Φs`` (n_s x k) and ``Φt`` (n_t x k) define the functional map
+
+    C = Φs[:, :kᵢ]ᵀ Ms Φt[T, :kᵢ]            (kᵢ x kᵢ, target -> source coefficients)
+
+so that ``Φs C ≈ Φt[T]``; the map is then recovered row by row as
+
+    T(x) = argmin_y ‖Φs[x, :kᵢ] C − Φt[y, :kᵢ]‖₂.
+
+Alternating the two steps while ``kᵢ`` grows from ``k0`` to ``k`` in steps of
+``step`` removes the high-frequency noise of the initial map: at small ``kᵢ`` the
+estimate of C averages the map over the whole shape, and each larger ``kᵢ`` only
+adds detail consistent with the coarser map.  The first C (at ``k0``) is projected
+onto the orthogonal matrices (Procrustes, through an SVD): the functional map of a
+near-isometry is nearly orthogonal, and the projection keeps a noisy initial map
+from shrinking the coarse coefficients.
+
+For large meshes, ``max_vertices`` runs every iteration but the last on that many
+vertices of each shape (spread along a Z-order curve; C is then a weighted least-squares
+fit), and the last step starts every source vertex from the image of its nearest sample
+and descends greedily on the target's edge graph, so no step costs ``n_s x n_t``.
+
+Measured (SCAPE, 12 pairs, 12.5k vertices, k = 100, defaults k0 = 20, step = 4, one
+BLAS thread on a busy 2-core machine): mean error 0.127 -> 0.081 with every vertex in
+every iteration (7 s per pair), 0.083-0.090 with ``max_vertices`` 3000-6000 (0.7-1.1 s).
+
+Nothing here can turn a correct map into its mirror image: the left/right choice
+is carried by the signs of the antisymmetric eigenfunctions in C, which are
+estimated from the initial map itself.  Refinement keeps whatever symmetry the
+initial map has chosen, right or wrong.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .shape import InputError, Shape
+
+__all__ = ["refine_map"]
+
+#: below this many coordinates the nearest neighbours come from a kd-tree; above it a
+#: kd-tree barely prunes and a blocked matrix product (brute force) is faster
+_KDTREE_MAX_DIM = 24
+#: rows of query x data distances held at once by the brute-force search
+_BLOCK = 1 << 22
+
+
+def _int_arg(value: Any, name: str, lo: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise InputError(f"`{name}` must be an integer, got {type(value).__name__}")
+    if int(value) < lo:
+        raise InputError(f"`{name}` must be at least {lo}, got {int(value)}")
+    return int(value)
+
+
+def _nearest(query: np.ndarray, data: np.ndarray) -> np.ndarray:
+    """Index of the Euclidean nearest row of ``data`` for every row of ``query``."""
+    if query.shape[0] == 0:
+        return np.zeros(0, dtype=np.int64)
+    if data.shape[1] <= _KDTREE_MAX_DIM:
+        _, idx = cKDTree(data).query(query, k=1, workers=-1)
+        return np.asarray(idx, dtype=np.int64)
+    # brute force in float32: argmin_y ‖y‖² − 2 q·y, in blocks of query rows (float32
+    # changes the answer only between near-ties: 0.01-0.04% of rows on SCAPE)
+    q32 = np.ascontiguousarray(query, dtype=np.float32)
+    d32 = np.ascontiguousarray(data, dtype=np.float32)
+    sq = np.einsum("ij,ij->i", d32, d32)
+    out = np.empty(query.shape[0], dtype=np.int64)
+    rows = max(1, _BLOCK // max(1, data.shape[0]))
+    for a in range(0, query.shape[0], rows):
+        g = q32[a : a + rows] @ d32.T
+        g *= -2.0
+        g += sq
+        out[a : a + rows] = np.argmin(g, axis=1)
+    return out
+
+
+def _descend(query: np.ndarray, data: np.ndarray, nbr: np.ndarray, start: np.ndarray) -> np.ndarray:
+    """Greedy descent on the target's edge graph towards the nearest row of ``data``.
+
+    ``nbr`` is ``(n_t, d)`` int64: the neighbours of every target vertex, padded with
+    the vertex itself.  Each query moves from ``start`` to its closest neighbour while
+    that is closer; at the last ``k`` the embedding varies slowly on the scale of an
+    edge, so this finds the nearest neighbour that a full search finds, locally.
+    """
+    cur = start.copy()
+    active = np.arange(query.shape[0])
+    chunk = max(1, (1 << 24) // (nbr.shape[1] * data.shape[1]))
+    for _ in range(10_000):
+        if active.size == 0:
+            break
+        moved = []
+        for a in range(0, active.size, chunk):
+            rows = active[a : a + chunk]
+            cand = nbr[cur[rows]]  # (r, d)
+            diff = data[cand] - query[rows, None, :]
+            best = np.argmin(np.einsum("rdk,rdk->rd", diff, diff), axis=1)
+            new = cand[np.arange(rows.size), best]
+            change = new != cur[rows]
+            cur[rows] = new
+            moved.append(rows[change])
+        active = np.concatenate(moved)
+    return cur
+
+
+def _neighbours(shape: Shape) -> np.ndarray:
+    """Padded neighbour table ``(n, 1 + max degree)`` of referenced vertices (self first)."""
+    A = shape.adjacency().tocsr()
+    ref = shape.referenced
+    A = A[:, ref] if not ref.all() else A
+    idx_map = np.flatnonzero(ref)
+    deg = np.diff(A.indptr)
+    n = shape.n_vertices
+    width = 1 + int(deg.max(initial=0))
+    table = np.repeat(np.arange(n, dtype=np.int64)[:, None], width, axis=1)
+    rows = np.repeat(np.arange(n), deg)
+    cols = np.arange(A.indices.size) - np.repeat(A.indptr[:-1], deg) + 1
+    table[rows, cols] = idx_map[A.indices] if not ref.all() else A.indices
+    return table
+
+
+def _subsample(V: np.ndarray, candidates: np.ndarray, m: int) -> np.ndarray:
+    """``m`` of ``candidates`` spread over the surface (stratified along a Z-order curve)."""
+    if m >= candidates.size:
+        return candidates
+    # stratified along a Morton (Z-order) curve of the positions: every j-th vertex in
+    # that order, O(n log n) where farthest-point sampling of 20k points would be slow
+    P = V[candidates]
+    lo = P.min(axis=0)
+    span = float((P.max(axis=0) - lo).max()) or 1.0
+    q = np.clip(((P - lo) / span * 1023).astype(np.int64), 0, 1023)
+    code = np.zeros(len(P), dtype=np.int64)
+    for bit in range(10):
+        for axis in range(3):
+            code |= ((q[:, axis] >> bit) & 1) << (3 * bit + axis)
+    order = candidates[np.argsort(code, kind="stable")]
+    pick = np.linspace(0, order.size - 1, m).round().astype(np.int64)
+    return np.sort(order[pick])
+
+
+def refine_map(
+    source: Shape,
+    target: Shape,
+    initial: Any,
+    *,
+    k: int | None = None,
+    k0: int | None = None,
+    step: int | None = None,
+    orthogonal_init: bool = True,
+    max_vertices: int | None = None,
+) -> np.ndarray:
+    """Refine a vertex map between near-isometric shapes with ZoomOut.
+
+    Parameters
+    ----------
+    source, target : Shape
+        The matched shapes; their Laplace spectra (``Shape.spectrum(k)``, cached)
+        are computed when not yet known.
+    initial : (n_source,) int64
+        Target vertex id of every source vertex; ``-1`` marks an unmatched vertex.
+    k : int, optional
+        Largest number of eigenpairs used (default 100, as in :func:`hkmatch.match`,
+        capped below the number of referenced vertices of either shape).
+    k0 : int, optional
+        Number of eigenpairs of the first, coarsest functional map (at least 2;
+        default ``k // 5``, i.e. 20 for ``k = 100``).  On SCAPE, starting at 20 beat
+        starting at 8 or 12: the coarsest maps of two poses disagree most.
+    step : int, optional
+        Increment of the number of eigenpairs between iterations (at least 1;
+        default ``max(1, k // 25)``, i.e. 4 for ``k = 100``).
+    orthogonal_init : bool
+        Project the first functional map onto the orthogonal matrices (default).
+    max_vertices : int, optional
+        When the source has more referenced vertices than this, the iterations
+        below ``k`` run on ``max_vertices`` source vertices spread over the surface
+        (the functional map is then a least-squares fit on them) and only the last
+        step maps every source vertex.  Default: all vertices in every iteration.
+
+    Returns
+    -------
+    (n_source,) int64
+        The refined map.  Entries that are ``-1`` in ``initial`` stay ``-1``; source
+        vertices that no triangle references keep their initial value; no vertex is
+        mapped to an unreferenced target vertex.
+
+    Raises
+    ------
+    InputError
+        When an argument has the wrong type, shape or range; the message names it.
+
+    Notes
+    -----
+    Cost per iteration: the functional map is ``O(n_s k²)``; the map recovery is a
+    nearest-neighbour search of ``n_s`` queries among ``n_t`` points in ``kᵢ``
+    dimensions (kd-tree up to 24 dimensions, a blocked matrix product above, i.e.
+    ``O(n_s n_t kᵢ)``; ``max_vertices`` bounds ``n_s`` for all iterations but the last).
+    """
+    if not isinstance(source, Shape):
+        raise InputError(f"`source` must be an hkmatch.Shape, got {type(source).__name__}")
+    if not isinstance(target, Shape):
+        raise InputError(f"`target` must be an hkmatch.Shape, got {type(target).__name__}")
+    n_s, n_t = source.n_vertices, target.n_vertices
+    T0 = np.asarray(initial)
+    if T0.ndim != 1 or T0.shape[0] != n_s:
+        raise InputError(
+            f"`initial` must have shape ({n_s},) (one target id per source vertex), got {T0.shape}"
+        )
+    integral_floats = (
+        np.issubdtype(T0.dtype, np.floating)
+        and bool(np.all(np.isfinite(T0)))
+        and bool(np.all(T0 == np.round(T0)))
+    )
+    if not (np.issubdtype(T0.dtype, np.integer) or integral_floats):
+        raise InputError(f"`initial` must hold integer vertex ids, got dtype {T0.dtype}")
+    T0 = T0.astype(np.int64)
+    bad = np.flatnonzero((T0 < -1) | (T0 >= n_t))
+    if bad.size:
+        i = int(bad[0])
+        raise InputError(
+            f"`initial` has target id {int(T0[i])} at position {i}, outside -1..{n_t - 1} "
+            f"({bad.size} such entries)"
+        )
+    n_ref = min(int(source.referenced.sum()), int(target.referenced.sum()))
+    if k is None:
+        k = min(100, n_ref - 1)
+    k = _int_arg(k, "k", 2)
+    if k >= n_ref:
+        raise InputError(
+            f"`k` must be smaller than the number of referenced vertices ({n_ref}), got {k}"
+        )
+    k0 = max(2, k // 5) if k0 is None else _int_arg(k0, "k0", 2)
+    step = max(1, k // 25) if step is None else _int_arg(step, "step", 1)
+    if k0 > k:
+        raise InputError(f"`k0` ({k0}) must not exceed `k` ({k})")
+    if max_vertices is not None:
+        max_vertices = _int_arg(max_vertices, "max_vertices", k)
+
+    phi_s = source.spectrum(k).evecs
+    phi_t = target.spectrum(k).evecs
+    mass = source.laplacian()[1].diagonal()
+
+    out = T0.copy()
+    # source vertices that are refined: referenced and matched
+    query = np.flatnonzero(source.referenced & (T0 >= 0))
+    data = np.flatnonzero(target.referenced)  # never map to an unreferenced vertex
+    if query.size == 0:
+        return out
+    sample, data_it = query, data
+    subsampled = False
+    if max_vertices is not None and max(query.size, data.size) > max_vertices:
+        subsampled = True
+        sample = _subsample(source.V, query, max_vertices)
+        data_it = _subsample(target.V, data, max_vertices)
+    w = mass[sample]
+    T = T0[sample]
+
+    sizes = list(range(k0, k, step)) + [k]
+    for it, ki in enumerate(sizes):
+        last = it == len(sizes) - 1
+        # only pairs that land on referenced target vertices inform C
+        ok = target.referenced[T]
+        A = phi_s[sample[ok], :ki]
+        B = phi_t[T[ok], :ki]
+        if not subsampled:
+            C = A.T @ (w[ok, None] * B)  # Φsᵀ Ms Φt[T]: M-orthonormal quadrature
+        else:
+            # least squares on the subsample: argmin_C ‖√w (A C − B)‖
+            # (normal equations: A has far more rows than columns and is well conditioned)
+            Aw = A * w[ok, None]
+            C = np.linalg.solve(Aw.T @ A, Aw.T @ B)
+        if it == 0 and orthogonal_init:
+            U, _, Vt = np.linalg.svd(C)
+            C = U @ Vt
+        if not last:
+            T = data_it[_nearest(phi_s[sample, :ki] @ C, phi_t[data_it, :ki])]
+        elif not subsampled:
+            out[query] = data[_nearest(phi_s[query, :ki] @ C, phi_t[data, :ki])]
+        else:
+            # every source vertex starts from the image of its nearest sample (in 3-D)
+            # and descends on the target's edge graph to its nearest neighbour
+            _, near = cKDTree(source.V[sample]).query(source.V[query], workers=-1)
+            Tq = _nearest(phi_s[sample, :ki] @ C, phi_t[data_it, :ki])
+            start = data_it[Tq][near]
+            out[query] = _descend(phi_s[query, :ki] @ C, phi_t[:, :ki], _neighbours(target), start)
+    return out

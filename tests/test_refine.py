@@ -1,0 +1,100 @@
+"""ZoomOut refinement: fixed point at the identity, denoising, bad input, -1 entries."""
+
+from __future__ import annotations
+
+import hkmatch
+import numpy as np
+import pytest
+from conftest import K_FIGURE
+from hkmatch.refine import refine_map
+
+
+def _noisy(shape: hkmatch.Shape, truth: np.ndarray, steps: int, seed: int = 0) -> np.ndarray:
+    """``truth`` moved by a random walk of ``steps`` edges on the target's edge graph."""
+    rng = np.random.default_rng(seed)
+    A = shape.adjacency()
+    out = truth.copy()
+    for _ in range(steps):
+        deg = np.diff(A.indptr)[out]
+        out = A.indices[A.indptr[out] + (rng.random(out.size) * deg).astype(np.int64)]
+    return out
+
+
+def _mean_error(target, m, truth, pts) -> float:
+    return float(hkmatch.geodesic_error(target, m[pts], truth[pts]).mean())
+
+
+def test_identity_is_a_fixed_point(figure_source):
+    ident = np.arange(figure_source.n_vertices, dtype=np.int64)
+    out = refine_map(figure_source, figure_source, ident, k=K_FIGURE)
+    assert out.dtype == np.int64 and out.shape == ident.shape
+    np.testing.assert_array_equal(out, ident)
+
+
+def test_noisy_identity_improves(figure_pair, figure_source, figure_target):
+    truth = figure_pair.truth
+    pts = hkmatch.evaluate.farthest_point_sampling(figure_source, 256)
+    noisy = _noisy(figure_target, truth, steps=6)
+    before = _mean_error(figure_target, noisy, truth, pts)
+    out = refine_map(figure_source, figure_target, noisy, k=K_FIGURE)
+    after = _mean_error(figure_target, out, truth, pts)
+    assert before > 0.03
+    assert after < 0.5 * before
+    # the true map stays (almost) the true map
+    kept = refine_map(figure_source, figure_target, truth, k=K_FIGURE)
+    assert _mean_error(figure_target, kept, truth, pts) < 0.01
+
+
+def test_subsampled_iterations(figure_pair, figure_source, figure_target):
+    truth = figure_pair.truth
+    pts = hkmatch.evaluate.farthest_point_sampling(figure_source, 256)
+    noisy = _noisy(figure_target, truth, steps=6)
+    before = _mean_error(figure_target, noisy, truth, pts)
+    out = refine_map(figure_source, figure_target, noisy, k=K_FIGURE, max_vertices=600)
+    assert _mean_error(figure_target, out, truth, pts) < 0.5 * before
+
+
+def test_unmatched_entries_stay_unmatched(figure_pair, figure_source, figure_target):
+    m = figure_pair.truth.copy()
+    m[::7] = -1
+    out = refine_map(figure_source, figure_target, m, k=K_FIGURE)
+    np.testing.assert_array_equal(out[::7], -1)
+    assert np.all(out[m >= 0] >= 0)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "words"),
+    [
+        ({"initial": np.zeros(5, dtype=np.int64)}, ["`initial`", "shape"]),
+        ({"initial": "abc"}, ["`initial`"]),
+        ({"initial": None, "fill": 1.5}, ["`initial`", "integer"]),
+        ({"initial": None, "fill": -2}, ["`initial`", "-2"]),
+        ({"initial": None, "fill": 10**9}, ["`initial`", "outside"]),
+        ({"k": 1}, ["`k`"]),
+        ({"k": 10**6}, ["`k`", "referenced"]),
+        ({"k0": 0}, ["`k0`"]),
+        ({"k0": 60, "k": 50}, ["`k0`"]),
+        ({"step": 0}, ["`step`"]),
+        ({"step": 2.5}, ["`step`", "integer"]),
+        ({"max_vertices": 3}, ["`max_vertices`"]),
+    ],
+)
+def test_bad_input_names_the_argument(figure_source, figure_target, kwargs, words):
+    kwargs = dict(kwargs)
+    fill = kwargs.pop("fill", 0)
+    initial = kwargs.pop("initial", None)
+    if initial is None:
+        initial = np.full(figure_source.n_vertices, fill)
+    kwargs.setdefault("k", K_FIGURE)
+    with pytest.raises(hkmatch.InputError) as err:
+        refine_map(figure_source, figure_target, initial, **kwargs)
+    for w in words:
+        assert w in str(err.value)
+
+
+def test_shapes_must_be_shapes(figure_source):
+    ident = np.arange(figure_source.n_vertices)
+    with pytest.raises(hkmatch.InputError, match="`target`"):
+        refine_map(figure_source, "mesh.off", ident)
+    with pytest.raises(hkmatch.InputError, match="`source`"):
+        refine_map(None, figure_source, ident)
