@@ -26,6 +26,13 @@ DIFFERENT_SOLUTION = 0.1
 #: a solution counts as orientation preserving when its orientation score is at
 #: least this fraction of the best score among the scored solutions
 ORIENTATION_BAR = 0.5
+#: solutions whose energy exceeds the lowest by more than this factor are never
+#: preferred for their orientation (a mirror image has nearly the same energy)
+FLIP_ENERGY_RATIO = 3.0
+#: first-landmark candidates kept per source feature (a pair and its mirror twin)
+PER_SOURCE = 3
+#: solutions propagated at most to find the runner-up beyond those already mapped
+MAX_RUNNER_UP_CHECKS = 16
 
 
 @dataclass(frozen=True)
@@ -55,7 +62,8 @@ class Match:
         orientation everywhere, -1 is a mirror image.
     solutions : structured array (landmarks int64 (2, 2), energy float64, orientation float64)
         Every two-landmark combination the automatic search scored, by energy
-        (empty when the landmarks were given).
+        (empty when the landmarks were given); orientation is NaN where it was
+        not needed (energy beyond the flip pool).
     times : (T,) float64
         The time samples (of the area-normalised shapes).
     timings : dict
@@ -270,7 +278,7 @@ def match(
     threads: int | None = None,
     seed: int = 0,
     n_sample: int = 1000,
-    n_rescore: int = 8,
+    n_rescore: int = 12,
     n_second: int = 4,
     max_features: int = 30,
     resolve_flips: bool = True,
@@ -289,19 +297,23 @@ def match(
        (at most ``max_features``, strongest first).
     4. Landmark search: ``E(p, q) = Σ_x min_y ‖Φ_p(x) − Ψ_q(y)‖∞²`` for every
        feature pair, on a seeded random sample of ``n_sample`` source vertices;
-       the ``n_rescore`` best pairs are re-scored on every source vertex.
+       the best pairs are re-scored on every source vertex: up to 3 target
+       features for each source feature in order of its best energy (so a pair
+       and its mirror twin stay together), ``n_rescore`` pairs in all.
     5. Second landmark: for each re-scored pair (p1, q1), ``p2`` is the source
        feature farthest from ``p1`` (least heat at the feature time) and ``q2``
        each of the ``n_second`` target features with the lowest ``E(p2, q2)``;
        every combination is scored with the two-landmark energy on the sample.
     6. Flips: the heat kernel is intrinsic and cannot tell a map from its mirror
-       image, so each combination's map (with the HKS block when ``hks``) is
+       image, so the combinations' maps (with the HKS block when ``hks``) are
        tested for orientation at a coarse scale: on 100 farthest-point cells of
        the source (16 vertices each, their images averaged), the sign of
        ``n · (a − x) × (b − x)`` for triples of neighbouring cells is compared
        between source and target (outward normals), giving a score in [-1, 1].
-       With ``resolve_flips`` the lowest-energy combination whose score is at
-       least half the best score wins; when no score is positive, or without
+       With ``resolve_flips``, among the combinations whose energy is at most
+       3x the lowest (a mirror image has nearly the same energy), the
+       lowest-energy one whose score is at least half the best score of that
+       pool wins; when no score there is positive, or without
        ``resolve_flips``, the lowest energy wins.
     7. Propagation: every source vertex takes its nearest target vertex under
        L∞ in the two-landmark heat-kernel-map space, with the HKS block
@@ -481,7 +493,14 @@ def _search(
         pairs, e1 = pairs[order], e1[order]
         cands = np.zeros(len(pairs), dtype=CANDIDATE_DTYPE)
         cands["p"], cands["q"], cands["energy"] = pairs[:, 0], pairs[:, 1], e1
-        top = pairs[: min(n_rescore, len(pairs))]
+        # the best few target features of each promising source feature, so that a
+        # pair's mirror twin (nearly the same energy) is re-scored beside it
+        picked: list[int] = []
+        for p in dict.fromkeys(pairs[:, 0].tolist()):
+            picked.extend(np.flatnonzero(pairs[:, 0] == p)[:PER_SOURCE].tolist())
+            if len(picked) >= n_rescore:
+                break
+        top = pairs[np.sort(np.asarray(picked[:n_rescore], dtype=np.int64))]
         if len(sample) < len(pb.s_ids):
             full = pb.energies(top[:, None, :], None, threads)
             top = top[np.lexsort((top[:, 1], top[:, 0], full))]
@@ -502,32 +521,47 @@ def _search(
         combos_a = np.asarray(combos, dtype=np.int64)
         e2 = pb.energies(combos_a, sample, threads)
     with prog.stage("orientation"):
-        images = []
-        scores = np.empty(len(combos_a))
-        for r, c in enumerate(combos_a):
-            img, _ = pb.propagate(c, hks, orient.query, threads)
-            images.append(img)
-            scores[r] = orient.score(img)
-        images_a = np.asarray(images)
+        images: dict[int, np.ndarray] = {}
+        scores = np.full(len(combos_a), np.nan)
+
+        def image(r: int) -> np.ndarray:
+            if r not in images:
+                images[r] = pb.propagate(combos_a[r], hks, orient.query, threads)[0]
+            return images[r]
+
+        def score_of(r: int) -> float:
+            if np.isnan(scores[r]):
+                scores[r] = orient.score(image(r))
+            return float(scores[r])
+
         if exclude_identity:
-            same = np.mean(images_a == orient.query[None, :], axis=1)
-            keep = same < 0.5
-            if np.any(keep):
-                e2 = np.where(keep, e2, np.inf)
+            same = np.array([np.mean(image(r) == orient.query) for r in range(len(combos_a))])
+            if np.any(same < 0.5):
+                e2 = np.where(same < 0.5, e2, np.inf)
         rank = np.lexsort((np.arange(len(e2)), e2))
-        best = rank[0]
-        if resolve_flips and np.max(scores) > 0:
-            # orientation-preserving: at least half as consistent as the most consistent
-            bar = ORIENTATION_BAR * float(np.max(scores))
-            good = [r for r in rank if scores[r] >= bar and np.isfinite(e2[r])]
-            if good:
-                best = good[0]
+        best = int(rank[0])
+        if resolve_flips:
+            # a mirror twin has nearly the energy of the best solution: only those compete
+            pool = [int(r) for r in rank if e2[r] <= FLIP_ENERGY_RATIO * e2[best]]
+            top_o = max((score_of(r) for r in pool), default=0.0)
+            if top_o > 0:
+                bar = ORIENTATION_BAR * top_o
+                best = next(r for r in pool if scores[r] >= bar)
+        score_of(best)
+        # runner-up: the lowest-energy solution whose map is clearly different
         Vt = pb.tgt.V_normalized
-        sep = np.linalg.norm(Vt[images_a] - Vt[images_a[best]][None], axis=2).mean(axis=1)
-        others = [
-            r for r in rank if r != best and sep[r] > DIFFERENT_SOLUTION and np.isfinite(e2[r])
-        ]
-        ratio = float(e2[others[0]] / e2[best]) if others and e2[best] > 0 else float("nan")
+        ratio = float("nan")
+        looked = 0
+        for r in rank.tolist():
+            if r == best or not np.isfinite(e2[r]):
+                continue
+            if r not in images and looked >= MAX_RUNNER_UP_CHECKS:
+                break
+            looked += 1
+            sep = float(np.linalg.norm(Vt[image(r)] - Vt[image(best)], axis=1).mean())
+            if sep > DIFFERENT_SOLUTION:
+                ratio = float(e2[r] / e2[best]) if e2[best] > 0 else float("nan")
+                break
         sols = np.zeros(len(rank), dtype=SOLUTION_DTYPE)
         sols["landmarks"] = combos_a[rank]
         sols["energy"] = e2[rank]
