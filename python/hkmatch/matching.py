@@ -11,6 +11,7 @@ from scipy.spatial import cKDTree
 
 from .features import feature_time, features
 from .heat import _check_ids, default_times
+from .refine import refine_map
 from .shape import InputError, Shape, Spectrum, as_shape, outward_normals
 
 __all__ = ["Match", "match", "symmetry"]
@@ -33,6 +34,10 @@ FLIP_ENERGY_RATIO = 3.0
 PER_SOURCE = 3
 #: solutions propagated at most to find the runner-up beyond those already mapped
 MAX_RUNNER_UP_CHECKS = 16
+#: at most this many near-equal-energy solutions are refined and compared
+MAX_POOL = 8
+#: vertices per shape of the coarse refinement of the compared solutions
+POOL_REFINE_VERTICES = 1000
 
 
 @dataclass(frozen=True)
@@ -255,6 +260,89 @@ class _Orientation:
         return float(np.sum(self.src_sign * t) / den) if den > 0 else 0.0
 
 
+def _distortion_probe(pb: _Problem, n: int = 300) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Farthest-point probe vertices, mid-range times and the source heat kernel there."""
+    ids = pb.s_ids[_fps(pb.src.V_normalized[pb.s_ids], n)]
+    T = len(pb.times)
+    td = pb.times[np.unique(np.round(np.linspace(T / 4, 3 * T / 4, 5)).astype(int).clip(0, T - 1))]
+    return ids, td, _kernel(pb.ss, ids, td)
+
+
+def _kernel(spec: Spectrum, ids: np.ndarray, td: np.ndarray) -> np.ndarray:
+    """``t k_t(a, b)`` for all probe pairs, (T', p, p)."""
+    W = np.exp(-np.outer(spec.evals, td)) * td
+    E = spec.evecs[ids]
+    return np.einsum("ak,kt,bk->tab", E, W, E)
+
+
+def _choose(
+    pb: _Problem,
+    combos: np.ndarray,
+    e2: np.ndarray,
+    rank: np.ndarray,
+    orient: _Orientation,
+    scores: np.ndarray,
+    *,
+    hks: bool,
+    threads: int | None,
+) -> int:
+    """Pick a solution among the near-equal-energy ones (mirror twins and part swaps).
+
+    Every distinct solution whose energy is at most ``FLIP_ENERGY_RATIO`` times the
+    lowest is propagated and coarsely refined (ZoomOut on ``POOL_REFINE_VERTICES``
+    samples), which makes its orientation test decisive; among the orientation
+    preserving ones (score > 0) the one whose refined map best preserves the heat
+    kernel between probe vertices wins (relative distortion, intrinsic and
+    independent of the landmarks).  Orientation scores of the pool go to ``scores``.
+    """
+    lowest = e2[rank[0]]
+    if not np.isfinite(lowest):
+        return int(rank[0])
+    pool: list[int] = []
+    seen: set[tuple] = set()
+    for r in rank.tolist():
+        if not e2[r] <= FLIP_ENERGY_RATIO * lowest or len(pool) >= MAX_POOL:
+            break
+        key = tuple(sorted(map(tuple, combos[r].tolist())))
+        if key not in seen:
+            seen.add(key)
+            pool.append(r)
+    if len(pool) == 1:
+        return pool[0]
+    probe, td, k_src = _distortion_probe(pb)
+    need = np.union1d(probe, orient.query)
+    scale = float(np.mean(np.abs(k_src)))
+    best, best_d = pool[0], np.inf
+    for r in pool:
+        img, _ = pb.propagate(combos[r], hks, None if pb.s_full else pb.s_ids, threads)
+        full = np.full(pb.src.n_vertices, -1, dtype=np.int64)
+        full[pb.s_ids] = img
+        ref = refine_map(
+            pb.src, pb.tgt, full, k=pb.ss.k, max_vertices=POOL_REFINE_VERTICES, points=need
+        )
+        scores[r] = orient.score(ref[orient.query])
+        d = float(np.mean(np.abs(k_src - _kernel(pb.ts, ref[probe], td)))) / scale
+        if scores[r] > 0 and d < best_d:
+            best, best_d = r, d
+    return best
+
+
+def _residuals(
+    pb: _Problem, lm: np.ndarray, hks: bool, image: np.ndarray, threads: int | None
+) -> np.ndarray:
+    """L∞ residual ``‖Φ(x) − Ψ(image[x])‖∞`` of every referenced source vertex."""
+    from . import _core
+
+    c = pb.compact(lm)
+    phi = _core.heat_kernel_map(
+        pb.s_evecs, pb.ss.evals, pb.times, np.ascontiguousarray(c[:, 0]), hks=hks, threads=threads
+    )
+    psi = _core.heat_kernel_map(
+        pb.t_evecs, pb.ts.evals, pb.times, np.ascontiguousarray(c[:, 1]), hks=hks, threads=threads
+    )
+    return np.max(np.abs(phi - psi[pb.t_pos[image]]), axis=1)
+
+
 def _farthest_feature(spec: Spectrum, feats: np.ndarray, p: int, t: float) -> int:
     """The feature with the least heat from ``p`` at time ``t`` (intrinsically farthest)."""
     others = feats[feats != p]
@@ -283,6 +371,8 @@ def match(
     max_features: int = 30,
     resolve_flips: bool = True,
     exclude_identity: bool = False,
+    refine: bool = True,
+    refine_vertices: int | None = 5000,
     progress: bool = False,
 ) -> Match:
     """Dense correspondence from ``source`` to ``target`` with the heat kernel.
@@ -304,20 +394,29 @@ def match(
        feature farthest from ``p1`` (least heat at the feature time) and ``q2``
        each of the ``n_second`` target features with the lowest ``E(p2, q2)``;
        every combination is scored with the two-landmark energy on the sample.
-    6. Flips: the heat kernel is intrinsic and cannot tell a map from its mirror
-       image, so the combinations' maps (with the HKS block when ``hks``) are
-       tested for orientation at a coarse scale: on 100 farthest-point cells of
-       the source (16 vertices each, their images averaged), the sign of
-       ``n · (a − x) × (b − x)`` for triples of neighbouring cells is compared
-       between source and target (outward normals), giving a score in [-1, 1].
-       With ``resolve_flips``, among the combinations whose energy is at most
-       3x the lowest (a mirror image has nearly the same energy), the
-       lowest-energy one whose score is at least half the best score of that
-       pool wins; when no score there is positive, or without
-       ``resolve_flips``, the lowest energy wins.
+    6. Flips and part swaps: the heat kernel is intrinsic and cannot tell a
+       map from its mirror image, so every distinct combination whose energy
+       is at most 3x the lowest (a mirror twin has nearly the same energy; at
+       most 8) is propagated (with the HKS block when ``hks``), coarsely
+       refined (ZoomOut on 1000 samples) and tested for orientation: on 100
+       farthest-point cells of the source (16 vertices each, their images
+       averaged), the sign of ``n · (a − x) × (b − x)`` for triples of
+       neighbouring cells is compared between source and target (outward
+       normals), giving a score in [-1, 1].  Among the orientation-preserving
+       ones (score > 0), the one whose refined map best preserves the heat
+       kernel ``t k_t(a, b)`` between 300 probe vertices at mid-range times
+       wins; when none preserves orientation, or without ``resolve_flips``,
+       the lowest energy wins.
     7. Propagation: every source vertex takes its nearest target vertex under
        L∞ in the two-landmark heat-kernel-map space, with the HKS block
        ``t_j k_{t_j}(x, x)`` appended when ``hks``.
+
+    8. Refinement (``refine``, beyond the paper): ZoomOut spectral upsampling
+       (:func:`hkmatch.refine.refine_map`) from ``k // 5`` to ``k``
+       eigenpairs, iterated on ``refine_vertices`` farthest-point samples of
+       each shape and extended to all vertices at the end; it removes the
+       vertex-level noise of the heat-kernel map but keeps its left/right
+       choice.  ``distance`` and ``orientation`` then describe the refined map.
 
     With ``landmarks=[(p, q), ...]`` steps 3-6 are skipped and the map is
     propagated from the given pairs.
@@ -347,6 +446,10 @@ def match(
     exclude_identity : bool
         Reject candidate pairs (p, p) and solutions close to the identity map
         (used by :func:`symmetry`).
+    refine : bool
+        Refine the propagated map (step 8).
+    refine_vertices : int or None
+        Vertices per shape the refinement iterates on (None: all).
     progress : bool
         Draw a stage progress bar on stderr.
 
@@ -358,7 +461,7 @@ def match(
 
     t_start = time.perf_counter()
     auto = landmarks is None
-    prog = Progress(8 if auto else 4, enabled=progress)
+    prog = Progress((8 if auto else 4) + bool(refine), enabled=progress)
     threads = _threads(threads)
     k = _int_option(k, "k", 2)
     n_times = _int_option(n_times, "n_times", 1)
@@ -403,6 +506,8 @@ def match(
         n_second=n_second,
         max_features=max_features,
         resolve_flips=bool(resolve_flips),
+        refine=bool(refine),
+        refine_vertices=refine_vertices,
         landmarks_given=not auto,
     )
     cands = np.zeros(0, dtype=CANDIDATE_DTYPE)
@@ -436,7 +541,11 @@ def match(
         full_dist = np.full(src.n_vertices, np.inf)
         full_map[pb.s_ids] = img
         full_dist[pb.s_ids] = dist
-        orientation = orient.score(full_map[orient.query])
+    if refine:
+        with prog.stage("refinement"):
+            full_map = refine_map(src, tgt, full_map, k=k, max_vertices=refine_vertices)
+            full_dist[pb.s_ids] = _residuals(pb, chosen, bool(hks), full_map[pb.s_ids], threads)
+    orientation = orient.score(full_map[orient.query])
     prog.close()
     timings = dict(prog.timings)
     timings["total"] = time.perf_counter() - t_start
@@ -529,11 +638,6 @@ def _search(
                 images[r] = pb.propagate(combos_a[r], hks, orient.query, threads)[0]
             return images[r]
 
-        def score_of(r: int) -> float:
-            if np.isnan(scores[r]):
-                scores[r] = orient.score(image(r))
-            return float(scores[r])
-
         if exclude_identity:
             same = np.array([np.mean(image(r) == orient.query) for r in range(len(combos_a))])
             if np.any(same < 0.5):
@@ -541,13 +645,9 @@ def _search(
         rank = np.lexsort((np.arange(len(e2)), e2))
         best = int(rank[0])
         if resolve_flips:
-            # a mirror twin has nearly the energy of the best solution: only those compete
-            pool = [int(r) for r in rank if e2[r] <= FLIP_ENERGY_RATIO * e2[best]]
-            top_o = max((score_of(r) for r in pool), default=0.0)
-            if top_o > 0:
-                bar = ORIENTATION_BAR * top_o
-                best = next(r for r in pool if scores[r] >= bar)
-        score_of(best)
+            best = _choose(pb, combos_a, e2, rank, orient, scores, hks=hks, threads=threads)
+        if np.isnan(scores[best]):
+            scores[best] = orient.score(image(best))
         # runner-up: the lowest-energy solution whose map is clearly different
         Vt = pb.tgt.V_normalized
         ratio = float("nan")

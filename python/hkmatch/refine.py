@@ -155,6 +155,7 @@ def refine_map(
     step: int | None = None,
     orthogonal_init: bool = True,
     max_vertices: int | None = None,
+    points: Any = None,
 ) -> np.ndarray:
     """Refine a vertex map between near-isometric shapes with ZoomOut.
 
@@ -182,6 +183,9 @@ def refine_map(
         below ``k`` run on ``max_vertices`` source vertices spread over the surface
         (the functional map is then a least-squares fit on them) and only the last
         step maps every source vertex.  Default: all vertices in every iteration.
+    points : (p,) int64, optional
+        Only these source vertices need a refined image (the last step maps just
+        them; every other vertex keeps its initial image).  Default: all.
 
     Returns
     -------
@@ -252,6 +256,12 @@ def refine_map(
     data = np.flatnonzero(target.referenced)  # never map to an unreferenced vertex
     if query.size == 0:
         return out
+    final = query
+    if points is not None:
+        pts = np.asarray(points, dtype=np.int64).reshape(-1)
+        if pts.size and (pts.min() < 0 or pts.max() >= n_s):
+            raise InputError(f"`points` must be source vertex ids in [0, {n_s})")
+        final = np.intersect1d(query, pts)
     sample, data_it = query, data
     subsampled = False
     if max_vertices is not None and max(query.size, data.size) > max_vertices:
@@ -281,12 +291,12 @@ def refine_map(
         if not last:
             T = data_it[_nearest(phi_s[sample, :ki] @ C, phi_t[data_it, :ki])]
         elif not subsampled:
-            out[query] = data[_nearest(phi_s[query, :ki] @ C, phi_t[data, :ki])]
+            out[final] = data[_nearest(phi_s[final, :ki] @ C, phi_t[data, :ki])]
         else:
             # every source vertex starts from the image of its nearest sample (in 3-D)
             # and descends on the target's edge graph to its nearest neighbour
-            _, near = cKDTree(source.V[sample]).query(source.V[query], workers=-1)
+            _, near = cKDTree(source.V[sample]).query(source.V[final], workers=-1)
             Tq = _nearest(phi_s[sample, :ki] @ C, phi_t[data_it, :ki])
             start = data_it[Tq][near]
-            out[query] = _descend(phi_s[query, :ki] @ C, phi_t[:, :ki], _neighbours(target), start)
+            out[final] = _descend(phi_s[final, :ki] @ C, phi_t[:, :ki], _neighbours(target), start)
     return out
