@@ -23,6 +23,7 @@ import numpy as np
 import scipy
 import scipy.sparse as sp
 import scipy.sparse.linalg as sla
+from _machine import cpu_model
 from scipy.spatial import cKDTree
 
 REPO = Path(__file__).resolve().parent.parent
@@ -98,14 +99,7 @@ def vectors(d: int, src: str, dst: str, landmark: int) -> tuple[np.ndarray, np.n
 
 
 def machine() -> str:
-    cpu = platform.processor() or "unknown cpu"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    cpu = cpu_model()
     return f"{os.cpu_count()} logical cores, {cpu}, {platform.system()} {platform.release()}"
 
 

@@ -43,6 +43,7 @@ from pathlib import Path
 
 import numpy as np
 import scipy
+from _machine import cpu_model
 from scipy.spatial import cKDTree
 
 REPO = Path(__file__).resolve().parent.parent
@@ -53,14 +54,7 @@ N_TIMES = 16
 
 
 def machine() -> str:
-    cpu = platform.processor() or "unknown cpu"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    cpu = cpu_model()
     try:
         load = " (load average {:.1f} {:.1f} {:.1f} at start)".format(*os.getloadavg())
     except OSError:
