@@ -213,7 +213,8 @@ def test_zero_area_triangles(variant):
     if variant == "repeated-id":
         s = Shape(V, F)
     else:  # the extra vertex is used only by the flat triangle: it carries no mass
-        with pytest.warns(ShapeWarning, match=r"1 vertices are referenced by no triangle of non-zero"):
+        unused = r"1 vertices are referenced by no triangle of non-zero"
+        with pytest.warns(ShapeWarning, match=unused):
             s = Shape(V, F)
         assert not s.referenced[-1] and s.referenced[:-1].all()
     with pytest.warns(ShapeWarning, match=r"1 zero-area triangles"):
