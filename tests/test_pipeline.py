@@ -121,6 +121,38 @@ def test_symmetry_is_the_mirror(mirror_shape):
         hkmatch.symmetry(mirror_shape, k=30, landmarks=[(0, 1)])
 
 
+def test_flip_is_resolved_on_a_mirror_symmetric_shape(mirror_shape):
+    """On a mirror-symmetric shape the mirror map ties on energy; orientation decides.
+
+    The target is a slightly stretched, permuted copy, for which the mirror solution
+    happens to have the (marginally) lower energy: energy alone picks the flip.
+    """
+    V = mirror_shape.V
+    V2, F2, truth = permuted_copy(V * np.array([1.04, 1.0, 0.97]), mirror_shape.F, seed=3)
+    target = hkmatch.Shape(V2, F2, name="mirror-stretched")
+    _, mirror = cKDTree(V).query(V * np.array([-1.0, 1.0, 1.0]))
+    m0 = hkmatch.match(mirror_shape, target, k=30, resolve_flips=False)
+    assert np.mean(m0.map == truth[mirror]) >= 0.95  # energy alone: the mirror image
+    assert m0.orientation < -0.5
+    m = hkmatch.match(mirror_shape, target, k=30)
+    assert np.mean(m.map == truth) >= 0.95
+    assert m.orientation > 0.5
+    # both twins were refined and tested, with opposite orientations, near-equal energies
+    sols = m.solutions[np.isfinite(m.solutions["orientation"])]
+    assert len(sols) >= 2
+    assert sols["orientation"].min() < -0.5 and sols["orientation"].max() > 0.5
+    assert m.energy == pytest.approx(m0.energy, rel=1e-6)
+    assert m.runner_up_ratio == pytest.approx(1.0, abs=1e-6)
+
+
+def test_refinement_can_be_switched_off(figure_source, figure_permuted):
+    target, truth = figure_permuted
+    m = hkmatch.match(figure_source, target, k=K_FIGURE, refine=False)
+    assert m.params["refine"] is False
+    assert "refinement" not in m.timings
+    assert np.mean(m.map == truth) >= 0.99
+
+
 @pytest.mark.data
 def test_permuted_real_mesh_is_recovered(data_dir):
     path = data_dir / "tosca_r" / "meshes" / "cat0.off"
