@@ -27,14 +27,11 @@ DIFFERENT_SOLUTION = 0.1
 #: a solution counts as orientation preserving when its orientation score is at
 #: least this fraction of the best score among the scored solutions
 ORIENTATION_BAR = 0.5
-#: solutions whose energy exceeds the lowest by more than this factor are never
-#: preferred for their orientation (a mirror image has nearly the same energy)
-FLIP_ENERGY_RATIO = 3.0
 #: first-landmark candidates kept per source feature (a pair and its mirror twin)
 PER_SOURCE = 3
 #: solutions propagated at most to find the runner-up beyond those already mapped
 MAX_RUNNER_UP_CHECKS = 16
-#: at most this many near-equal-energy solutions are refined and compared
+#: this many distinct lowest-energy solutions are refined and compared
 MAX_POOL = 8
 #: vertices per shape of the coarse refinement of the compared solutions
 POOL_REFINE_VERTICES = 1000
@@ -286,12 +283,11 @@ def _choose(
     hks: bool,
     threads: int | None,
 ) -> int:
-    """Pick a solution among the near-equal-energy ones (mirror twins and part swaps).
+    """Pick a solution among the lowest-energy ones (mirror twins and part swaps).
 
-    Every distinct solution whose energy is at most ``FLIP_ENERGY_RATIO`` times the
-    lowest is propagated and coarsely refined (ZoomOut on ``POOL_REFINE_VERTICES``
-    samples), which makes its orientation test decisive; among the orientation
-    preserving ones (score > 0) the one whose refined map best preserves the heat
+    The ``MAX_POOL`` distinct solutions of lowest energy are propagated and coarsely
+    refined (ZoomOut on ``POOL_REFINE_VERTICES`` samples), which makes their
+    orientation test decisive; among the orientation-preserving ones (score > 0) the one whose refined map best preserves the heat
     kernel between probe vertices wins (relative distortion, intrinsic and
     independent of the landmarks).  Orientation scores of the pool go to ``scores``.
     """
@@ -301,7 +297,7 @@ def _choose(
     pool: list[int] = []
     seen: set[tuple] = set()
     for r in rank.tolist():
-        if not e2[r] <= FLIP_ENERGY_RATIO * lowest or len(pool) >= MAX_POOL:
+        if not np.isfinite(e2[r]) or len(pool) >= MAX_POOL:
             break
         key = tuple(sorted(map(tuple, combos[r].tolist())))
         if key not in seen:
@@ -395,9 +391,9 @@ def match(
        each of the ``n_second`` target features with the lowest ``E(p2, q2)``;
        every combination is scored with the two-landmark energy on the sample.
     6. Flips and part swaps: the heat kernel is intrinsic and cannot tell a
-       map from its mirror image, so every distinct combination whose energy
-       is at most 3x the lowest (a mirror twin has nearly the same energy; at
-       most 8) is propagated (with the HKS block when ``hks``), coarsely
+       map from its mirror image, and E ranks part swaps (an arm for the other
+       arm) close to the truth.  So the 8 distinct combinations of lowest
+       energy are each propagated (with the HKS block when ``hks``), coarsely
        refined (ZoomOut on 1000 samples) and tested for orientation: on 100
        farthest-point cells of the source (16 vertices each, their images
        averaged), the sign of ``n · (a − x) × (b − x)`` for triples of
@@ -405,8 +401,9 @@ def match(
        normals), giving a score in [-1, 1].  Among the orientation-preserving
        ones (score > 0), the one whose refined map best preserves the heat
        kernel ``t k_t(a, b)`` between 300 probe vertices at mid-range times
-       wins; when none preserves orientation, or without ``resolve_flips``,
-       the lowest energy wins.
+       (intrinsic, and independent of the landmarks) wins; when none
+       preserves orientation, or without ``resolve_flips``, the lowest energy
+       wins.
     7. Propagation: every source vertex takes its nearest target vertex under
        L∞ in the two-landmark heat-kernel-map space, with the HKS block
        ``t_j k_{t_j}(x, x)`` appended when ``hks``.
