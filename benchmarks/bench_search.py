@@ -10,7 +10,7 @@ is |P| x |Q| = 20 x 20 = 400 candidate pairs.
   search   : E(p, q) = sum_{x in sample} min_y ||Phi_p(x) - Psi_q(y)||_inf^2 for all
              400 pairs, sample = 1000 random source vertices (seed 0), as
              hkmatch.match does it.
-  protocol : the search plus re-scoring the best 8 pairs on all source vertices
+  protocol : the search plus re-scoring the best pairs on all source vertices (12, as match())
              (steps 4 of hkmatch.match; the second landmark is not included).
 
 hkmatch  : one call of hkmatch._core.landmark_energies (all pairs), median of --runs.
@@ -24,7 +24,7 @@ baseline : the same search written the obvious way with numpy + scipy: for each 
            vertices per pair and extrapolated linearly to n.
 
     python benchmarks/bench_search.py [--shape cat] [--src 0] [--dst 1] [--n-features 20]
-                                      [--sample 1000] [--rescore 8] [--runs 3]
+                                      [--sample 1000] [--rescore 12] [--runs 3]
                                       [--baseline-q 20] [--rescore-subset 5000]
 
 Data: $HKMATCH_DATA (default ../shared/data relative to the repo root).
@@ -138,7 +138,7 @@ def main() -> None:
     ap.add_argument("--dst", default="1")
     ap.add_argument("--n-features", type=int, default=20)
     ap.add_argument("--sample", type=int, default=1000)
-    ap.add_argument("--rescore", type=int, default=8)
+    ap.add_argument("--rescore", type=int, default=12)
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument(
         "--baseline-q", type=int, default=20, help="target features timed for the baseline"
