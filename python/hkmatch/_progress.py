@@ -44,6 +44,9 @@ class Progress:
         self.done = 0
         self.timings: dict[str, float] = {}
         self._drawn = False
+        # a log file gets one line per slow stage instead of a redrawn bar
+        isatty = getattr(self.stream, "isatty", None)
+        self.tty = bool(isatty()) if callable(isatty) else False
 
     def _draw(self, label: str, elapsed: float, final: bool = False) -> None:
         width = 24
@@ -60,7 +63,7 @@ class Progress:
         start = time.perf_counter()
         stop = threading.Event()
         ticker = None
-        if self.enabled:
+        if self.enabled and self.tty:
 
             def tick() -> None:
                 if stop.wait(self.delay):
@@ -81,6 +84,9 @@ class Progress:
             self.timings[label] = self.timings.get(label, 0.0) + elapsed
             if self.enabled and self._drawn:
                 self._draw(label, elapsed, final=True)
+            elif self.enabled and not self.tty and elapsed > self.delay:
+                self.stream.write(f"{self.done + 1}/{self.stages} {label} {elapsed:.1f}s\n")
+                self.stream.flush()
             self.done += 1
 
     def close(self) -> None:
