@@ -287,9 +287,10 @@ def _choose(
 
     The ``MAX_POOL`` distinct solutions of lowest energy are propagated and coarsely
     refined (ZoomOut on ``POOL_REFINE_VERTICES`` samples), which makes their
-    orientation test decisive; among the orientation-preserving ones (score > 0) the one whose refined map best preserves the heat
-    kernel between probe vertices wins (relative distortion, intrinsic and
-    independent of the landmarks).  Orientation scores of the pool go to ``scores``.
+    orientation test decisive; among the orientation-preserving ones (score > 0)
+    the one whose refined map best preserves the heat kernel between probe
+    vertices wins (relative distortion, intrinsic and independent of the
+    landmarks).  Orientation scores of the pool go to ``scores``.
     """
     lowest = e2[rank[0]]
     if not np.isfinite(lowest):
