@@ -1,5 +1,4 @@
 import os
-import time
 from pathlib import Path
 
 import numpy as np
@@ -230,11 +229,9 @@ def test_real_mesh_oracle_and_speed():
     b = rng.integers(0, t.n_vertices, 300)
     got = ev.geodesic_error(t, a, b)
     np.testing.assert_allclose(got, oracle_distances(t.V, t.F, a, b) / np.sqrt(t.area), rtol=1e-10)
-    # a realistic map (truth + a few edges of noise) scores 1024 FPS points fast
+    # a realistic map (truth + a few edges of noise) on 1024 FPS points (speed: benchmarks)
     s = Shape.load(DATA / "scape" / "meshes" / "mesh000.off")
     A = t.adjacency()
     f = np.array([A.indices[A.indptr[i]] for i in range(t.n_vertices)])
-    start = time.perf_counter()
     sc = ev.score(s, t, f, np.arange(s.n_vertices))
-    assert time.perf_counter() - start < 2.0
     assert sc.n_points == 1024 and 0 < sc.mean < 0.05
