@@ -14,10 +14,9 @@ import statistics
 import time
 from pathlib import Path
 
+import hkmatch
 import numpy as np
 from _machine import cpu_model
-
-import hkmatch
 from hkmatch import evaluate as ev
 
 DATA = Path(os.environ.get("HKMATCH_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
