@@ -572,8 +572,12 @@ def _plot_curves(
 
     groups = _by_dataset(rows)
     n = len(groups)
-    fig = Figure(figsize=(6.4 * n, 4.8))
-    axes = fig.subplots(1, n, squeeze=False)[0]
+    cols = min(n, 2)
+    rows_ = -(-n // cols)
+    fig = Figure(figsize=(6.4 * cols, 4.8 * rows_))
+    axes = fig.subplots(rows_, cols, squeeze=False).ravel()
+    for ax in axes[n:]:
+        ax.set_visible(False)
     x = CURVE_THRESHOLDS
     for ax, (ds, rs) in zip(axes, groups.items()):
         curves = [r["curve"] for r in rs if r.get("curve") and len(r["curve"]) == len(x)]
