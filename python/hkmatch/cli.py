@@ -87,6 +87,17 @@ def _report(m: Any, args: argparse.Namespace, extra: dict[str, Any]) -> dict[str
     }
 
 
+def _write_outputs(m: Any, args: argparse.Namespace, inputs: dict[str, Any]) -> int:
+    """Write the optional JSON report, then the map (both atomically)."""
+    if args.json:
+        rep = _report(m, args, inputs)
+        _write_atomic(Path(args.json), lambda fh: fh.write(json.dumps(rep, indent=2).encode()))
+    write_map(args.output, m.map)
+    if not args.quiet:
+        print(f"{m!r}\nwrote {args.output}", file=sys.stderr)
+    return 0
+
+
 def _cmd_match(args: argparse.Namespace) -> int:
     from .matching import match
     from .shape import Shape
@@ -102,13 +113,7 @@ def _cmd_match(args: argparse.Namespace) -> int:
         threads=args.threads,
         progress=not args.quiet,
     )
-    if args.json:
-        rep = _report(m, args, {"source": str(args.source), "target": str(args.target)})
-        _write_atomic(Path(args.json), lambda fh: fh.write(json.dumps(rep, indent=2).encode()))
-    write_map(args.output, m.map)
-    if not args.quiet:
-        print(f"{m!r}\nwrote {args.output}", file=sys.stderr)
-    return 0
+    return _write_outputs(m, args, {"source": str(args.source), "target": str(args.target)})
 
 
 def _cmd_symmetry(args: argparse.Namespace) -> int:
@@ -117,13 +122,7 @@ def _cmd_symmetry(args: argparse.Namespace) -> int:
 
     sh = Shape.load(args.shape)
     m = symmetry(sh, k=args.k, n_times=args.times, threads=args.threads, progress=not args.quiet)
-    if args.json:
-        rep = _report(m, args, {"shape": str(args.shape)})
-        _write_atomic(Path(args.json), lambda fh: fh.write(json.dumps(rep, indent=2).encode()))
-    write_map(args.output, m.map)
-    if not args.quiet:
-        print(f"{m!r}\nwrote {args.output}", file=sys.stderr)
-    return 0
+    return _write_outputs(m, args, {"shape": str(args.shape)})
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
