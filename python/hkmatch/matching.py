@@ -10,7 +10,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .features import feature_time, features
-from .heat import _check_ids, default_times
+from .heat import _check_ids, _check_times, default_times, heat_kernel
 from .refine import refine_map
 from .shape import InputError, Shape, Spectrum, as_shape, outward_normals
 
@@ -130,13 +130,8 @@ class _Problem:
         if times is None:
             self.times = default_times(self.ss, n_times)
         else:
-            self.times = np.ascontiguousarray(times, dtype=np.float64).reshape(-1)
-            if (
-                self.times.size == 0
-                or not np.all(np.isfinite(self.times))
-                or np.any(self.times <= 0)
-            ):
-                raise InputError("`times` must be a non-empty array of positive finite numbers")
+            self.times = _check_times(times)
+        self._full: dict[tuple[bytes, bool], tuple[np.ndarray, np.ndarray]] = {}
         # compact ids: only vertices some triangle uses take part
         self.s_ids = np.flatnonzero(src.referenced)
         self.t_ids = np.flatnonzero(tgt.referenced)
@@ -177,6 +172,19 @@ class _Problem:
             hks=False,
             threads=threads,
         )
+
+    def propagate_all(
+        self, lm: np.ndarray, hks: bool, threads: int | None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`propagate` of every referenced source vertex, remembered per landmark set.
+
+        The flip choice maps its candidates fully and the winner's map is the
+        result, so it is computed once.
+        """
+        key = (np.asarray(lm, dtype=np.int64).tobytes(), bool(hks))
+        if key not in self._full:
+            self._full[key] = self.propagate(lm, hks, None if self.s_full else self.s_ids, threads)
+        return self._full[key]
 
     def propagate(
         self, lm: np.ndarray, hks: bool, query: np.ndarray | None, threads: int | None
@@ -262,14 +270,12 @@ def _distortion_probe(pb: _Problem, n: int = 300) -> tuple[np.ndarray, np.ndarra
     ids = pb.s_ids[_fps(pb.src.V_normalized[pb.s_ids], n)]
     T = len(pb.times)
     td = pb.times[np.unique(np.round(np.linspace(T / 4, 3 * T / 4, 5)).astype(int).clip(0, T - 1))]
-    return ids, td, _kernel(pb.ss, ids, td)
+    return ids, td, _scaled_kernel(pb.src, pb.ss, ids, td)
 
 
-def _kernel(spec: Spectrum, ids: np.ndarray, td: np.ndarray) -> np.ndarray:
+def _scaled_kernel(shape: Shape, spec: Spectrum, ids: np.ndarray, td: np.ndarray) -> np.ndarray:
     """``t k_t(a, b)`` for all probe pairs, (T', p, p)."""
-    W = np.exp(-np.outer(spec.evals, td)) * td
-    E = spec.evecs[ids]
-    return np.einsum("ak,kt,bk->tab", E, W, E)
+    return heat_kernel(shape, ids, ids, td, spec) * td[:, None, None]
 
 
 def _choose(
@@ -311,14 +317,14 @@ def _choose(
     scale = float(np.mean(np.abs(k_src)))
     best, best_d = pool[0], np.inf
     for r in pool:
-        img, _ = pb.propagate(combos[r], hks, None if pb.s_full else pb.s_ids, threads)
+        img, _ = pb.propagate_all(combos[r], hks, threads)
         full = np.full(pb.src.n_vertices, -1, dtype=np.int64)
         full[pb.s_ids] = img
         ref = refine_map(
             pb.src, pb.tgt, full, k=pb.ss.k, max_vertices=POOL_REFINE_VERTICES, points=need
         )
         scores[r] = orient.score(ref[orient.query])
-        d = float(np.mean(np.abs(k_src - _kernel(pb.ts, ref[probe], td)))) / scale
+        d = float(np.mean(np.abs(k_src - _scaled_kernel(pb.tgt, pb.ts, ref[probe], td)))) / scale
         if scores[r] > 0 and d < best_d:
             best, best_d = r, d
     return best
@@ -534,7 +540,7 @@ def match(
         with prog.stage("energy"):
             energy = float(pb.energies(chosen[None], None, threads)[0])
     with prog.stage("propagation"):
-        img, dist = pb.propagate(chosen, bool(hks), None if pb.s_full else pb.s_ids, threads)
+        img, dist = pb.propagate_all(chosen, bool(hks), threads)
         full_map = np.full(src.n_vertices, -1, dtype=np.int64)
         full_dist = np.full(src.n_vertices, np.inf)
         full_map[pb.s_ids] = img
