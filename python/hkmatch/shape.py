@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import hashlib
+import io
+import logging
 import os
 import re
+import struct
 import tempfile
 import warnings
 from dataclasses import dataclass
@@ -26,6 +29,8 @@ _CACHE_VERSION = "1"
 #: below this many vertices the generalised eigenproblem is solved densely
 _DENSE_LIMIT = 300
 _SUFFIXES = {".off", ".ply", ".obj", ".stl"}
+#: larger coordinates would overflow squared lengths and areas in float64
+_MAX_COORDINATE = 1e150
 
 
 class InputError(ValueError):
@@ -85,6 +90,13 @@ def _check_arrays(V: Any, F: Any, name: str) -> tuple[np.ndarray, np.ndarray]:
     if not np.all(np.isfinite(V)):
         bad = int(np.flatnonzero(~np.all(np.isfinite(V), axis=1))[0])
         raise InputError(f"{name}: `V` has non-finite coordinates (first at vertex {bad})")
+    big = np.abs(V).max(axis=1) > _MAX_COORDINATE
+    if big.any():
+        bad = int(np.flatnonzero(big)[0])
+        raise InputError(
+            f"{name}: `V` has coordinates too large to compute areas with (|x| > "
+            f"{_MAX_COORDINATE:g}, first at vertex {bad}: {V[bad].tolist()})"
+        )
     if not np.issubdtype(F.dtype, np.integer):
         if (
             np.issubdtype(F.dtype, np.floating)
@@ -170,7 +182,16 @@ class Shape:
     # -- construction ---------------------------------------------------------------
     @classmethod
     def load(cls, path: str | os.PathLike[str], **kwargs: Any) -> Shape:
-        """Read a mesh file (OFF, PLY, OBJ, STL) keeping the file's own vertex ids."""
+        """Read a mesh file (OFF, PLY, OBJ, STL) keeping the file's own vertex ids.
+
+        The file is checked before it is parsed: an empty file, a binary file
+        named ``.off`` or ``.obj``, counts that the file is too short to hold
+        (a truncated file or a corrupt header) and a binary STL of the wrong
+        length are refused with an :class:`InputError` naming the file, so
+        that absurd declared counts never allocate memory.  Everything else
+        the reader (trimesh, ``process=False``) rejects is reported the same
+        way.  Keyword arguments go to :class:`Shape`.
+        """
         import trimesh
 
         p = Path(path)
@@ -178,28 +199,60 @@ class Shape:
             raise InputError(f"{p}: no such file")
         if p.is_dir():
             raise InputError(f"{p}: is a directory, not a mesh file")
-        if p.suffix.lower() not in _SUFFIXES:
+        suffix = p.suffix.lower()
+        if suffix not in _SUFFIXES:
             raise InputError(
                 f"{p}: unsupported mesh format {p.suffix!r} (use one of "
                 f"{', '.join(sorted(_SUFFIXES))})"
             )
+        info = _precheck(p)
+        log = logging.getLogger("trimesh")
+        level = log.level
+        log.setLevel(logging.CRITICAL + 1)  # trimesh logs parse failures to stderr
         try:
-            with warnings.catch_warnings():
+            with warnings.catch_warnings(), np.errstate(all="ignore"):
                 warnings.simplefilter("ignore")
-                mesh = trimesh.load(str(p), process=False, force="mesh")
+                if info.text is not None:  # not UTF-8: parse the latin-1 reading
+                    mesh = trimesh.load(
+                        file_obj=io.BytesIO(info.text.encode()),
+                        file_type=suffix[1:],
+                        process=False,
+                        force="mesh",
+                    )
+                else:
+                    mesh = trimesh.load(str(p), process=False, force="mesh")
         except Exception as exc:  # trimesh raises many kinds of errors on bad files
-            raise InputError(f"{p}: cannot be read as a mesh ({exc})") from None
+            what = str(exc) or type(exc).__name__
+            if isinstance(exc, (KeyError, IndexError)) or len(what) < 8:
+                what = f"{type(exc).__name__}: {what}"
+            what = " ".join(what.split())[:200]
+            raise InputError(f"{p}: cannot be read as a mesh ({info.kind}: {what})") from None
+        finally:
+            log.setLevel(level)
         if not isinstance(mesh, trimesh.Trimesh):
             raise InputError(f"{p}: does not contain a triangle mesh")
         V = np.asarray(mesh.vertices)
         F = np.asarray(mesh.faces)
-        declared = _declared_faces(p)
+        if F.size == 0:
+            n_v = max(len(V), info.vertices or 0)
+            if n_v:
+                raise InputError(
+                    f"{p}: has {n_v} vertices but no faces (a point cloud?); "
+                    "a triangle mesh is needed"
+                )
+            raise InputError(f"{p}: the mesh is empty (no vertices and no faces could be read)")
+        declared = info.faces
         if declared is not None and F.ndim == 2 and len(F) != declared:
+            if len(F) > declared:
+                raise InputError(
+                    f"{p}: has non-triangular faces ({declared} faces declared, {len(F)} "
+                    "triangles after splitting); triangulate the mesh first"
+                )
             raise InputError(
-                f"{p}: has non-triangular faces ({declared} faces declared, {len(F)} triangles "
-                "after splitting); triangulate the mesh first"
+                f"{p}: declares {declared} faces but only {len(F)} triangles could be read "
+                "(a truncated file, or faces with fewer than 3 vertices)"
             )
-        if p.suffix.lower() == ".stl" and len(V):
+        if suffix == ".stl" and len(V):
             # STL stores a triangle soup: share coincident corners, in order of appearance
             _, first, inverse = np.unique(V, axis=0, return_index=True, return_inverse=True)
             order = np.argsort(first, kind="stable")
@@ -377,29 +430,167 @@ class Shape:
         return Spectrum(evals, np.ascontiguousarray(evecs), n_zero)
 
 
-def _declared_faces(path: Path) -> int | None:
-    """Number of faces a file declares (OFF, PLY headers; OBJ face lines), if known."""
-    suffix = path.suffix.lower()
+#: bytes read from the start of a file to check its header
+_HEAD_BYTES = 1 << 16
+_PLY_SIZES = {
+    "char": 1, "uchar": 1, "int8": 1, "uint8": 1,
+    "short": 2, "ushort": 2, "int16": 2, "uint16": 2,
+    "int": 4, "uint": 4, "int32": 4, "uint32": 4, "float": 4, "float32": 4,
+    "double": 8, "float64": 8,
+}  # fmt: skip
+
+
+@dataclass
+class _FileInfo:
+    """What the header check learnt about a mesh file."""
+
+    kind: str  # "OFF", "binary PLY", ... for messages
+    vertices: int | None = None  # declared vertex count
+    faces: int | None = None  # declared face count
+    text: str | None = None  # the file decoded as latin-1 when it is not UTF-8
+
+
+def _too_short(p: Path, what: str, need: int, size: int) -> InputError:
+    return InputError(
+        f"{p}: declares {what}, which needs at least {need} bytes, but the file has "
+        f"{size} bytes (truncated, or a corrupt header)"
+    )
+
+
+def _precheck(p: Path) -> _FileInfo:
+    """Check a mesh file's header against its size before any parser allocates memory.
+
+    Declared counts are bounded by the smallest number of bytes each vertex or
+    face needs in that format, so a corrupt count (``2**31`` vertices in a
+    300-byte file) is refused here.  Raises :class:`InputError` naming the file.
+    """
+    suffix = p.suffix.lower()
     try:
+        size = p.stat().st_size
+        with open(p, "rb") as fh:
+            head = fh.read(_HEAD_BYTES)
+    except OSError as exc:
+        raise InputError(f"{p}: cannot be read ({exc.strerror or exc})") from None
+    if not head.strip():
+        raise InputError(f"{p}: the file is empty ({size} bytes)")
+    if suffix in (".off", ".obj"):
+        fmt = suffix[1:].upper()
+        info = _FileInfo(fmt)
+        if b"\0" in head:
+            raise InputError(
+                f"{p}: is a binary file, not a text {fmt} file (NUL byte at offset "
+                f"{head.index(bytes(1))})"
+            )
+        try:
+            head.decode("utf-8")
+            data = None
+        except UnicodeDecodeError as exc:
+            if exc.start < len(head) - 4:  # not only a character cut at the 64k boundary
+                data = p.read_bytes()
+            else:
+                data = None
+        if data is not None:
+            try:
+                data.decode("utf-8")
+            except UnicodeDecodeError:
+                info.text = data.decode("latin-1")
         if suffix == ".obj":
-            data = path.read_bytes()
-            return len(re.findall(rb"(?m)^[ \t]*f[ \t]", data))
-        with open(path, "rb") as fh:
-            head = fh.read(4096).decode("latin-1")
-    except OSError:
-        return None
-    if suffix == ".off":
-        tokens = [t for line in head.splitlines() for t in line.split("#", 1)[0].split()]
+            whole = data if data is not None else p.read_bytes()
+            info.faces = len(re.findall(rb"(?m)^[ \t]*f[ \t]", whole))
+            return info
+        text = head.decode("latin-1")
+        tokens = [t for line in text.splitlines() for t in line.split("#", 1)[0].split()]
         if tokens and tokens[0].upper().endswith("OFF"):
             tokens = tokens[1:]
-        try:
-            return int(tokens[1])
-        except (IndexError, ValueError):
-            return None
+        counts: list[int] = []
+        for t in tokens[:2]:
+            try:
+                counts.append(int(t))
+            except ValueError:
+                break
+        if len(counts) == 2:
+            nv, nf = counts
+            if nv < 0 or nf < 0:
+                raise InputError(f"{p}: negative vertex or face count ({nv} vertices, {nf} faces)")
+            # a vertex is at least "0 0 0\n" (6 bytes), a face "3 0 0 0\n" (8 bytes)
+            need = 6 * nv + 8 * nf
+            if need > size:
+                raise _too_short(p, f"{nv} vertices and {nf} faces", need, size)
+            info.vertices, info.faces = nv, nf
+        return info
     if suffix == ".ply":
-        m = re.search(r"(?m)^element\s+face\s+(\d+)", head)
-        return int(m.group(1)) if m else None
-    return None
+        return _precheck_ply(p, head, size)
+    return _precheck_stl(p, head, size)
+
+
+def _precheck_ply(p: Path, head: bytes, size: int) -> _FileInfo:
+    info = _FileInfo("PLY")
+    end = re.search(rb"end_header[ \t]*\r?\n", head)
+    if not head.startswith(b"ply") or end is None:
+        raise InputError(
+            f"{p}: is not a PLY file (it must start with 'ply' and have an 'end_header' line "
+            f"in its first {_HEAD_BYTES} bytes)"
+        )
+    lines = head[: end.start()].decode("latin-1").splitlines()
+    fmt = next((ln.split()[1] for ln in lines if ln.startswith("format ") and ln.split()[1:]), "")
+    if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
+        raise InputError(f"{p}: unknown PLY format {fmt!r} (ascii or binary_*_endian)")
+    binary = fmt != "ascii"
+    info.kind = f"{'binary' if binary else 'ascii'} PLY"
+    elements: list[list[Any]] = []  # [name, count, min bytes per row]
+    for ln in lines[1:]:
+        parts = ln.split()
+        if not parts:
+            continue
+        if parts[0] == "element":
+            try:
+                count = int(parts[2])
+            except (IndexError, ValueError):
+                raise InputError(f"{p}: malformed PLY header line {ln.strip()!r}") from None
+            if count < 0:
+                raise InputError(f"{p}: negative element count in PLY header ({ln.strip()!r})")
+            elements.append([parts[1], count, 0])
+        elif parts[0] == "property" and elements:
+            if len(parts) >= 5 and parts[1] == "list":
+                # the length field plus (at least) three entries for a face
+                n = 3 if elements[-1][0] == "face" else 0
+                row = _PLY_SIZES.get(parts[2], 1) + n * _PLY_SIZES.get(parts[3], 1)
+                elements[-1][2] += row if binary else 2 * (1 + n)
+            else:
+                elements[-1][2] += _PLY_SIZES.get(parts[-2], 1) if binary else 2
+    body = size - end.end()
+    need = sum(count * row for _, count, row in elements)
+    if need > body:
+        what = ", ".join(f"{count} {name!r} elements" for name, count, _ in elements)
+        raise _too_short(p, what, need + end.end(), size)
+    counts = {name: count for name, count, _ in elements}
+    info.vertices = counts.get("vertex")
+    info.faces = counts.get("face", 0)
+    return info
+
+
+def _precheck_stl(p: Path, head: bytes, size: int) -> _FileInfo:
+    if size >= 84:
+        (count,) = struct.unpack("<I", head[80:84])
+        if 84 + 50 * count == size:
+            return _FileInfo("binary STL", faces=None)
+    if head.lstrip().lower().startswith(b"solid"):
+        if b"\0" in head:
+            raise InputError(
+                f"{p}: starts like an ASCII STL ('solid') but holds binary data, and is not "
+                "a binary STL of the right length either"
+            )
+        return _FileInfo("ASCII STL")
+    if size < 84:
+        raise InputError(
+            f"{p}: is neither an ASCII STL (starting with 'solid') nor a binary STL "
+            f"(at least 84 bytes; the file has {size})"
+        )
+    (count,) = struct.unpack("<I", head[80:84])
+    raise InputError(
+        f"{p}: is not a valid binary STL: its header declares {count} triangles "
+        f"({84 + 50 * count} bytes) but the file has {size} bytes (truncated or corrupt)"
+    )
 
 
 def _check_k(k: Any, shape: Shape) -> int:
