@@ -6,7 +6,7 @@ eigensolve; a multithreaded Rust core (``hkmatch._core``) runs the landmark
 search and the exact L∞ nearest-neighbour propagation.
 """
 
-from . import datasets, evaluate
+from . import datasets, evaluate, plot
 from ._core import __version__
 from ._core import linf_nearest as _linf_nearest
 from .evaluate import geodesic_error
@@ -33,6 +33,7 @@ __all__ = [
     "hks",
     "linf_nearest",
     "match",
+    "plot",
     "symmetry",
 ]
 
