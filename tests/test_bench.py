@@ -247,3 +247,111 @@ def test_real_scape_pair_ground_truth(tmp_path):
     )
     r = rows[0]
     assert r["n_points"] == 1024 and r["mean"] == 0 and r["sym_mean"] > 0.1 and not r["flipped"]
+
+
+# -- pictures of the worst pairs, options of a results folder -------------------------------
+def test_pictures_of_the_worst_pairs(tmp_path):
+    import matplotlib.image as mpimg
+
+    d = shared_dataset(tmp_path)
+    out = tmp_path / "out"
+    rows = bench.run_benchmark(
+        d,
+        out,
+        matcher=Matcher(mirror_pairs={("a2", "a0")}),
+        progress=False,
+        n_samples=64,
+        pictures=2,
+    )
+    worst = sorted(rows, key=lambda r: -r["mean"])[:2]
+    assert worst[0]["source"] == "a2"  # the mirrored pair is the worst
+    got = sorted(p.name for p in (out / "pairs").iterdir())
+    assert got == sorted(f"{r['source']}__{r['target']}.png" for r in worst)
+    img = mpimg.imread(str(out / "pairs" / "a2__a0.png"))
+    assert img.shape[:2] == (1000 + 26, 1550) and np.ptp(img[..., :3]) > 0.5
+    with np.load(out / "maps" / "a0__a1.npz") as z:
+        assert z["map"].shape == (162,) and z["points"].shape == z["errors"].shape == (64,)
+    # fewer pictures on a re-run: the surplus one goes
+    bench.run_benchmark(d, out, matcher=Matcher(), progress=False, n_samples=64, pictures=1)
+    assert [p.name for p in (out / "pairs").iterdir()] == ["a2__a0.png"]
+
+
+def test_resume_with_other_options_is_refused(tmp_path):
+    d = shared_dataset(tmp_path)
+    out = tmp_path / "out"
+    m = Matcher()
+    bench.run_benchmark(
+        d,
+        out,
+        limit=1,
+        matcher=m,
+        progress=False,
+        n_samples=64,
+        match_options={"k": 30},
+        pictures=0,
+    )
+    before = (out / "results.jsonl").read_bytes()
+    for opts, samples, pattern in [
+        ({"k": 40}, 64, r"k=30, samples=64; now k=40, samples=64"),
+        ({}, 64, r"now samples=64"),
+        ({"k": 30}, 128, r"now k=30, samples=128"),
+    ]:
+        with pytest.raises(InputError, match=pattern) as exc:
+            bench.run_benchmark(
+                d, out, matcher=m, progress=False, n_samples=samples, match_options=opts, pictures=0
+            )
+        assert str(out) in str(exc.value) and "\n" not in str(exc.value)
+    assert (out / "results.jsonl").read_bytes() == before and len(m.calls) == 1
+    # the same options resume
+    bench.run_benchmark(
+        d, out, matcher=m, progress=False, n_samples=64, match_options={"k": 30}, pictures=0
+    )
+    assert len(m.calls) == 3
+
+
+def test_resume_of_a_folder_from_before_options_json(tmp_path):
+    d = shared_dataset(tmp_path)
+    out = tmp_path / "out"
+
+    def matcher(source, target, **options):
+        r = Matcher()(source, target)
+        return FakeMatch(map=r.map, params={"k": options.get("k", 100)})
+
+    bench.run_benchmark(
+        d,
+        out,
+        limit=1,
+        matcher=matcher,
+        progress=False,
+        n_samples=64,
+        match_options={"k": 30},
+        pictures=0,
+    )
+    (out / "options.json").unlink()
+    with pytest.raises(InputError, match=r"other options \(k=30; now k=40"):
+        bench.run_benchmark(
+            d,
+            out,
+            matcher=matcher,
+            progress=False,
+            n_samples=64,
+            match_options={"k": 40},
+            pictures=0,
+        )
+    rows = bench.run_benchmark(
+        d, out, matcher=matcher, progress=False, n_samples=64, match_options={"k": 30}, pictures=0
+    )
+    assert len(rows) == 3 and (out / "options.json").exists()
+
+
+def test_cli_refuses_other_options_in_one_line(tmp_path, monkeypatch, capsys):
+    from hkmatch.cli import main
+
+    d = shared_dataset(tmp_path)
+    monkeypatch.setattr(bench, "_default_matcher", lambda: Matcher())
+    out = tmp_path / "o"
+    argv = ["bench", str(d), "-o", str(out), "--limit", "1", "--quiet", "--samples", "16"]
+    assert main([*argv, "--k", "12"]) == 0
+    assert main([*argv, "--k", "13"]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 1 and err[0].startswith("hkmatch: error: ") and "k=12" in err[0]

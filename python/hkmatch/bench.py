@@ -14,6 +14,15 @@ Output (in ``OUT_DIR``)
     Cumulative error curves (fraction of points with error <= x, x in 0..0.25).  The
     reference file holds per-pair summaries only, so the published methods appear as
     markers at x = 0.25 (their mean fraction below 0.25), not as curves.
+``maps/<source>__<target>.npz``
+    Per pair: ``map`` (the vertex map), ``points`` (true target vertices of the
+    evaluated points) and ``errors`` (their geodesic errors).
+``pairs/<source>__<target>.png``
+    Pictures of the worst few pairs (highest mean error): the correspondence from two
+    sides and the error on the target (see :func:`hkmatch.plot.correspondence`).
+``options.json``
+    The match options and sample count the results were made with; a re-run with other
+    options is refused rather than mixed with them.
 """
 
 from __future__ import annotations
@@ -38,6 +47,9 @@ from .groundtruth import REFERENCE_SETS, Benchmark, load_benchmark
 from .shape import InputError, Shape, ShapeWarning
 
 __all__ = ["CURVE_THRESHOLDS", "add_parser", "load_reference", "run_benchmark", "run_cli"]
+
+#: pictures drawn by default: the pairs with the highest mean error
+N_PICTURES = 3
 
 #: thresholds at which each pair's cumulative curve is stored in results.jsonl
 CURVE_THRESHOLDS = np.round(np.linspace(0.0, 0.25, 51), 6)
@@ -234,6 +246,7 @@ def _run_pair(
     matcher: Callable[..., Any],
     options: dict[str, Any],
     n_samples: int,
+    maps_dir: Path | None = None,
 ) -> dict[str, Any]:
     t0 = time.perf_counter()
     S, T = shapes.get(source), shapes.get(target)
@@ -245,6 +258,8 @@ def _run_pair(
         m = matcher(S, T, **options)
     t2 = time.perf_counter()
     sc = score(S, T, m.map, gt, n_samples=n_samples, threads=options.get("threads"))
+    if maps_dir is not None:
+        _save_pair(maps_dir / f"{_pair_stem(source, target)}.npz", m.map, sc.truth, sc.errors)
     t3 = time.perf_counter()
     timings = {str(k): float(v) for k, v in dict(getattr(m, "timings", {}) or {}).items()}
     timings.update({"load": t_load, "match": t2 - t1, "evaluate": t3 - t2})
@@ -266,6 +281,74 @@ def _run_pair(
     return row
 
 
+def _pair_stem(source: str, target: str) -> str:
+    return f"{source}__{target}".replace(os.sep, "_")
+
+
+def _save_pair(path: Path, mapping: Any, points: Any, errors: Any) -> None:
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez_compressed(
+        tmp,
+        map=np.asarray(mapping, dtype=np.int64),
+        points=np.asarray(points, dtype=np.int64),
+        errors=np.asarray(errors, dtype=np.float64),
+    )
+    os.replace(tmp, path)
+
+
+# -- options of a results folder --------------------------------------------------------
+def _options_record(options: dict[str, Any], n_samples: int) -> dict[str, Any]:
+    return {"match_options": _jsonable(options), "n_samples": int(n_samples)}
+
+
+def _fmt_options(rec: dict[str, Any]) -> str:
+    items = [f"{k}={json.dumps(v)}" for k, v in sorted(rec["match_options"].items())]
+    items.append(f"samples={rec['n_samples']}")
+    return ", ".join(items) if items else "defaults"
+
+
+def _check_options(out: Path, rows: list[dict[str, Any]], rec: dict[str, Any]) -> None:
+    """Refuse to add results made with other options to a folder's earlier ones."""
+    path = out / "options.json"
+    if not rows:
+        return
+    if path.exists():
+        try:
+            old = json.loads(path.read_text())
+        except ValueError:
+            raise InputError(
+                f"{path}: is not valid JSON; remove it or use another OUT_DIR"
+            ) from None
+        if not isinstance(old, dict) or "match_options" not in old:
+            raise InputError(f"{path}: not an hkmatch options record; use another OUT_DIR")
+        old.setdefault("n_samples", 1024)
+        same = json.dumps(old, sort_keys=True) == json.dumps(rec, sort_keys=True)
+    else:  # results from before options.json: compare what the rows recorded
+        for r in rows:
+            params = r.get("params") or {}
+            diff = [k for k, v in rec["match_options"].items() if k in params and params[k] != v]
+            if diff or (r.get("n_points") or 0) > rec["n_samples"]:
+                was = ", ".join(f"{k}={json.dumps(params[k])}" for k in diff)
+                was = was or f"{r.get('n_points')} evaluation points per pair"
+                raise InputError(
+                    f"{out}: holds results made with other options ({was}; now "
+                    f"{_fmt_options(rec)}): use another OUT_DIR or delete "
+                    f"{out / 'results.jsonl'}"
+                )
+        return
+    if not same:
+        raise InputError(
+            f"{out}: holds results made with other options ({_fmt_options(old)}; now "
+            f"{_fmt_options(rec)}): use another OUT_DIR or delete {out / 'results.jsonl'}"
+        )
+
+
+def _write_options(out: Path, rec: dict[str, Any]) -> None:
+    tmp = out / "options.json.tmp"
+    tmp.write_text(json.dumps(rec, indent=2, sort_keys=True) + "\n")
+    os.replace(tmp, out / "options.json")
+
+
 # -- the runner -------------------------------------------------------------------------
 def run_benchmark(
     dataset_dir: str | os.PathLike[str],
@@ -278,6 +361,7 @@ def run_benchmark(
     progress: bool = True,
     n_samples: int = 1024,
     matcher: Callable[..., Any] | None = None,
+    pictures: int = N_PICTURES,
 ) -> list[dict[str, Any]]:
     """Match and score every pair of a dataset folder, resumably.
 
@@ -286,8 +370,9 @@ def run_benchmark(
     dataset_dir : path
         A folder with ``pairs.tsv`` (see :mod:`hkmatch.groundtruth`).
     out_dir : path
-        Receives ``results.jsonl``, ``summary.md`` and ``curve.png``; pairs already in
-        ``results.jsonl`` are not run again.
+        Receives ``results.jsonl``, ``summary.md``, ``curve.png``, ``options.json``,
+        ``maps/`` and ``pairs/`` (pictures of the worst pairs); pairs already in
+        ``results.jsonl`` are not run again (with the same options only).
     limit : int, optional
         Only the first ``limit`` pairs of ``pairs.tsv``.
     reference : path, optional
@@ -304,6 +389,9 @@ def run_benchmark(
         Farthest-point samples per pair for shared numbering and large ``.vts`` truth.
     matcher : callable, optional
         Replaces :func:`hkmatch.match` (same signature and result fields).
+    pictures : int
+        Draw ``pairs/<source>__<target>.png`` for this many pairs with the highest mean
+        error (0: none).
 
     Returns
     -------
@@ -313,7 +401,8 @@ def run_benchmark(
     Raises
     ------
     InputError
-        Bad dataset folder, missing mesh, bad ground truth (naming the file).  Pairs
+        Bad dataset folder, missing mesh, bad ground truth (naming the file), or
+        ``OUT_DIR`` holds results made with other match options or sample count.  Pairs
         finished before the failure stay in ``results.jsonl``.
     """
     bench = load_benchmark(dataset_dir)
@@ -322,6 +411,8 @@ def run_benchmark(
             raise InputError(f"`limit` must be a positive integer, got {limit!r}")
     if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
         raise InputError(f"`jobs` must be a positive integer, got {jobs!r}")
+    if isinstance(pictures, bool) or not isinstance(pictures, int) or pictures < 0:
+        raise InputError(f"`pictures` must be a non-negative integer, got {pictures!r}")
     pairs = bench.pairs[:limit] if limit else list(bench.pairs)
     for name in {n for p in pairs for n in p}:  # fail before any work on a missing mesh
         bench.mesh_path(name)
@@ -335,6 +426,11 @@ def run_benchmark(
     out.mkdir(parents=True, exist_ok=True)
     results_path = out / "results.jsonl"
     rows = _read_results(results_path)
+    rec = _options_record(options, n_samples)
+    _check_options(out, rows, rec)
+    _write_options(out, rec)
+    maps_dir = out / "maps"
+    maps_dir.mkdir(exist_ok=True)
     done = {(r.get("dataset"), r.get("source"), r.get("target")) for r in rows}
     todo = [p for p in pairs if (bench.name, p[0], p[1]) not in done]
 
@@ -344,19 +440,68 @@ def run_benchmark(
     try:
         if jobs == 1 or len(todo) <= 1:
             for s, t in todo:
-                row = _run_pair(bench, shapes, s, t, matcher, options, n_samples)
+                row = _run_pair(bench, shapes, s, t, matcher, options, n_samples, maps_dir)
                 shapes.release(s, t)
                 writer.write(row)
                 rows.append(row)
                 prog.update(row)
         else:
-            _run_threads(bench, shapes, todo, matcher, options, n_samples, jobs, writer, rows, prog)
+            _run_threads(
+                bench, shapes, todo, matcher, options, n_samples, jobs, writer, rows, prog, maps_dir
+            )
     finally:
         writer.close()
         prog.close()
         _write_reports(out, rows, ref_rows)
     by_key = {(r.get("dataset"), r.get("source"), r.get("target")): r for r in rows}
-    return [by_key[(bench.name, s, t)] for s, t in pairs if (bench.name, s, t) in by_key]
+    selected = [by_key[(bench.name, s, t)] for s, t in pairs if (bench.name, s, t) in by_key]
+    _write_pictures(out, bench, selected, pictures)
+    return selected
+
+
+def _write_pictures(out: Path, bench: Benchmark, rows: list[dict[str, Any]], n: int) -> None:
+    """Draw the ``n`` pairs with the highest mean error into ``out/pairs``."""
+    have = [
+        r
+        for r in rows
+        if r.get("mean") is not None
+        and (out / "maps" / f"{_pair_stem(r['source'], r['target'])}.npz").is_file()
+    ]
+    worst = sorted(have, key=lambda r: -float(r["mean"]))[:n]
+    pdir = out / "pairs"
+    keep = {f"{_pair_stem(r['source'], r['target'])}.png" for r in worst}
+    names = {f"{_pair_stem(r['source'], r['target'])}.png" for r in rows}
+    if pdir.is_dir():  # pictures of this dataset's pairs that are no longer among the worst
+        for f in pdir.glob("*.png"):
+            if f.name in names and f.name not in keep:
+                f.unlink()
+    if not worst:
+        return
+    try:
+        from . import plot
+
+        plot._matplotlib()
+    except ImportError as exc:
+        sys.stderr.write(f"hkmatch: warning: pair pictures not drawn: {exc}\n")
+        return
+    pdir.mkdir(exist_ok=True)
+    for r in worst:
+        stem = _pair_stem(r["source"], r["target"])
+        with np.load(out / "maps" / f"{stem}.npz") as z:
+            mapping, points, errors = z["map"], z["points"], z["errors"]
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", ShapeWarning)
+            S = Shape.load(bench.mesh_path(r["source"]))
+            T = Shape.load(bench.mesh_path(r["target"]))
+        flip = ", flipped" if r.get("flipped") else ""
+        plot.correspondence(
+            S,
+            T,
+            mapping,
+            pdir / f"{stem}.png",
+            errors=(points, errors),
+            title=f"{bench.name}: {r['source']} -> {r['target']}, mean error {r['mean']:.3f}{flip}",
+        )
 
 
 def _run_threads(
@@ -370,6 +515,7 @@ def _run_threads(
     writer: _Writer,
     rows: list[dict[str, Any]],
     prog: _PairProgress,
+    maps_dir: Path | None = None,
 ) -> None:
     """Worker threads take pairs in order; this thread writes every finished row."""
     work: queue.Queue[tuple[str, str]] = queue.Queue()
@@ -385,7 +531,7 @@ def _run_threads(
             except queue.Empty:
                 break
             try:
-                row = _run_pair(bench, shapes, s, t, matcher, options, n_samples)
+                row = _run_pair(bench, shapes, s, t, matcher, options, n_samples, maps_dir)
             except BaseException as exc:  # handed to the main thread
                 stop.set()
                 results.put(("error", exc))
@@ -509,7 +655,10 @@ def _write_reports(
     tmp = out / "summary.md.tmp"
     tmp.write_text(text)
     os.replace(tmp, out / "summary.md")
-    _plot_curves(out / "curve.png", rows, ref_rows)
+    try:
+        _plot_curves(out / "curve.png", rows, ref_rows)
+    except ImportError as exc:
+        sys.stderr.write(f"hkmatch: warning: curve.png not drawn: {exc}\n")
 
 
 def _summary_md(rows: list[dict[str, Any]], ref_rows: list[dict[str, Any]] | None) -> str:
@@ -568,7 +717,9 @@ def _summary_md(rows: list[dict[str, Any]], ref_rows: list[dict[str, Any]] | Non
 def _plot_curves(
     path: Path, rows: list[dict[str, Any]], ref_rows: list[dict[str, Any]] | None
 ) -> None:
-    from matplotlib.figure import Figure  # no pyplot: no GUI backend, no global state
+    from .plot import _matplotlib
+
+    Figure, _ = _matplotlib()  # no pyplot: no GUI backend, no global state
 
     groups = _by_dataset(rows)
     n = len(groups)
@@ -631,7 +782,8 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         description=(
             "Match every pair of DATASET_DIR/pairs.tsv and score it under the Princeton "
             "benchmark protocol; writes OUT_DIR/results.jsonl, summary.md and curve.png. "
-            "Re-running with the same OUT_DIR skips the pairs already done."
+            "Re-running with the same OUT_DIR skips the pairs already done (and refuses "
+            "an OUT_DIR whose results were made with other options)."
         ),
     )
     p.add_argument("dataset_dir", metavar="DATASET_DIR", help="folder with pairs.tsv and meshes/")
@@ -652,6 +804,13 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--samples", type=int, default=1024, metavar="S", help="evaluation points per pair"
+    )
+    p.add_argument(
+        "--pictures",
+        type=int,
+        default=N_PICTURES,
+        metavar="N",
+        help=f"draw pairs/<source>__<target>.png for the N worst pairs (default {N_PICTURES})",
     )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run_cli)
@@ -675,6 +834,7 @@ def run_cli(args: argparse.Namespace) -> int:
         match_options=options,
         progress=not args.quiet,
         n_samples=args.samples,
+        pictures=args.pictures,
     )
     if not args.quiet:
         st = _dataset_stats(rows)

@@ -56,6 +56,7 @@ def _write_atomic(path: Path, writer: Any) -> None:
     try:
         with os.fdopen(fd, "wb") as fh:
             writer(fh)
+        os.chmod(tmp, 0o644)  # mkstemp makes the file private
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
@@ -71,6 +72,101 @@ def write_map(path: str | os.PathLike[str], mapping: np.ndarray) -> None:
         _write_atomic(p, lambda fh: np.save(fh, arr))
     else:
         _write_atomic(p, lambda fh: fh.write(("\n".join(map(str, arr.tolist())) + "\n").encode()))
+
+
+def read_map(path: str | os.PathLike[str], n_source: int, n_target: int) -> np.ndarray:
+    """Read a vertex map written by ``hkmatch match`` (``.npy``, else one id per line).
+
+    Raises
+    ------
+    InputError
+        The file is missing or unreadable, an entry is not an integer, the length is not
+        ``n_source`` or an id is outside ``-1 .. n_target - 1`` (naming the file).
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"{p}: no such file" if not p.exists() else f"{p}: is not a file")
+    if p.suffix.lower() == ".npy":
+        try:
+            arr = np.load(p, allow_pickle=False)
+        except (OSError, ValueError) as exc:
+            raise InputError(f"{p}: cannot be read as a .npy array ({exc})") from None
+        if arr.ndim != 1 or not (np.issubdtype(arr.dtype, np.integer) or arr.size == 0):
+            raise InputError(
+                f"{p}: must hold a 1-d integer array, got shape {arr.shape} dtype {arr.dtype}"
+            )
+        ids = arr.astype(np.int64)
+    else:
+        try:
+            text = p.read_text()
+        except (OSError, UnicodeDecodeError) as exc:
+            raise InputError(f"{p}: cannot be read as text ({exc})") from None
+        vals = []
+        for lineno, line in enumerate(text.splitlines(), 1):
+            tok = line.split()
+            if not tok:
+                continue
+            if len(tok) != 1:
+                raise InputError(f"{p}:{lineno}: expected one vertex id per line, got {line!r}")
+            try:
+                vals.append(int(tok[0]))
+            except ValueError:
+                raise InputError(f"{p}:{lineno}: not an integer vertex id: {tok[0]!r}") from None
+        ids = np.asarray(vals, dtype=np.int64)
+    if ids.shape[0] != n_source:
+        raise InputError(
+            f"{p}: has {ids.shape[0]} ids but the source has {n_source} vertices (one id per "
+            "source vertex)"
+        )
+    bad = np.flatnonzero((ids < -1) | (ids >= n_target))
+    if bad.size:
+        raise InputError(
+            f"{p}: id {int(ids[bad[0]])} for source vertex {int(bad[0])} is outside -1 .. "
+            f"{n_target - 1} (the target has {n_target} vertices)"
+        )
+    return ids
+
+
+def _views_arg(text: str) -> list[str]:
+    from .plot import VIEWS
+
+    views = [v.strip() for v in text.split(",") if v.strip()]
+    bad = [v for v in views if v not in VIEWS]
+    if not views or bad:
+        raise argparse.ArgumentTypeError(
+            f"--views must be a comma-separated list of {', '.join(VIEWS)}, got {text!r}"
+        )
+    return views
+
+
+def _size_arg(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(x) for x in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"--size must look like WIDTHxHEIGHT in pixels, e.g. 960x500, got {text!r}"
+        ) from None
+    return w, h
+
+
+def _check_png(path: Path | None, args: argparse.Namespace, errors: bool = False) -> None:
+    """Fail before any work on a picture that could not be drawn or written."""
+    if path is None:
+        return
+    from .plot import check_picture
+
+    views = getattr(args, "views", ("front", "back"))
+    check_picture(path, views=views, size=getattr(args, "size", None), errors=errors)
+
+
+def _draw(what: str, fn: Any, *args: Any, **kwargs: Any) -> bool:
+    """Draw a picture; without matplotlib say so in one line and carry on."""
+    try:
+        fn(*args, **kwargs)
+    except ImportError as exc:
+        print(f"hkmatch: warning: {what} not drawn: {exc}", file=sys.stderr)
+        return False
+    return True
 
 
 def _report(m: Any, args: argparse.Namespace, extra: dict[str, Any]) -> dict[str, Any]:
@@ -102,6 +198,7 @@ def _cmd_match(args: argparse.Namespace) -> int:
     from .matching import match
     from .shape import Shape
 
+    _check_png(args.png, args)
     src = Shape.load(args.source)
     tgt = Shape.load(args.target)
     m = match(
@@ -113,7 +210,39 @@ def _cmd_match(args: argparse.Namespace) -> int:
         threads=args.threads,
         progress=not args.quiet,
     )
-    return _write_outputs(m, args, {"source": str(args.source), "target": str(args.target)})
+    code = _write_outputs(m, args, {"source": str(args.source), "target": str(args.target)})
+    if args.png is not None:
+        from . import plot
+
+        if (
+            _draw(
+                "--png",
+                plot.correspondence,
+                src,
+                tgt,
+                m.map,
+                args.png,
+                views=args.views,
+                size=args.size,
+            )
+            and not args.quiet
+        ):
+            print(f"wrote {args.png}", file=sys.stderr)
+    return code
+
+
+def _cmd_show(args: argparse.Namespace) -> int:
+    from . import plot
+    from .shape import Shape
+
+    _check_png(args.output, args)
+    src = Shape.load(args.source)
+    tgt = Shape.load(args.target)
+    mapping = read_map(args.map, src.n_vertices, tgt.n_vertices)
+    plot.correspondence(src, tgt, mapping, args.output, views=args.views, size=args.size)
+    if not args.quiet:
+        print(f"wrote {args.output}", file=sys.stderr)
+    return 0
 
 
 def _cmd_symmetry(args: argparse.Namespace) -> int:
@@ -131,6 +260,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     from .matching import match
     from .shape import Shape
 
+    _check_png(args.png, args, errors=True)
     t0 = time.perf_counter()
     pair = articulated_pair(args.n_vertices, seed=args.seed)
     src = Shape(*pair.source, name="source")
@@ -158,6 +288,23 @@ def _cmd_demo(args: argparse.Namespace) -> int:
             + [f"evaluate {ev:.2f}"]
         )
     )
+    if args.png is not None:
+        from . import plot
+
+        # the demo's target is rotated: draw it in the source's frame, fitted to the truth
+        R = plot._fit_rotation(tgt.V[pair.truth], src.V)
+        if _draw(
+            "--png",
+            plot.correspondence,
+            src,
+            tgt,
+            m.map,
+            args.png,
+            errors=(pair.truth, err),
+            target_rotation=R,
+            title=f"hkmatch demo: {src.n_vertices} vertices, mean error {float(np.mean(err)):.4f}",
+        ):
+            print(f"  picture              {args.png}")
     return 0
 
 
@@ -166,6 +313,24 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--times", type=int, default=16, help="number of time samples T (default 16)")
     p.add_argument("--threads", type=int, default=None, help="threads (default: all cores)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def _picture_options(p: argparse.ArgumentParser, flag: str, help: str) -> None:
+    p.add_argument(flag, type=Path, metavar="PIC.png", help=help)
+    p.add_argument(
+        "--views",
+        type=_views_arg,
+        default=["front", "back"],
+        metavar="V1,V2",
+        help="views of the picture (default front,back)",
+    )
+    p.add_argument(
+        "--size",
+        type=_size_arg,
+        default=None,
+        metavar="WxH",
+        help="picture size in pixels (default 960 x 500 per view)",
+    )
 
 
 class _Parser(argparse.ArgumentParser):
@@ -193,8 +358,37 @@ def build_parser() -> argparse.ArgumentParser:
         help="a known correspondence (repeatable); skips the search",
     )
     p.add_argument("--json", type=Path, help="write a JSON report here")
+    _picture_options(p, "--png", "also draw the correspondence into this PNG")
     _common(p)
     p.set_defaults(func=_cmd_match)
+
+    p = sub.add_parser(
+        "show",
+        help="draw a map (from `hkmatch match` or anywhere) as a PNG",
+        description="Draw SOURCE coloured by position and TARGET coloured through MAP "
+        "(one 0-based target vertex id per source vertex, .txt or .npy); unmatched "
+        "vertices are grey.",
+    )
+    p.add_argument("source", type=Path)
+    p.add_argument("target", type=Path)
+    p.add_argument("map", type=Path, metavar="MAP")
+    p.add_argument("-o", "--output", required=True, type=Path, help="the PNG to write")
+    p.add_argument(
+        "--views",
+        type=_views_arg,
+        default=["front", "back"],
+        metavar="V1,V2",
+        help="views, e.g. front,back (default), left, right, top, bottom",
+    )
+    p.add_argument(
+        "--size",
+        type=_size_arg,
+        default=None,
+        metavar="WxH",
+        help="image size in pixels (default 960 x 500 per view)",
+    )
+    p.add_argument("--quiet", action="store_true", help="no messages")
+    p.set_defaults(func=_cmd_show)
 
     p = sub.add_parser("symmetry", help="intrinsic self-symmetry map of SHAPE")
     p.add_argument("shape", type=Path)
@@ -206,6 +400,14 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("demo", help="match the built-in articulated figure and score it")
     p.add_argument("--n-vertices", type=int, default=5000)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--png",
+        nargs="?",
+        const=Path("hkmatch-demo.png"),
+        type=Path,
+        metavar="PIC",
+        help="draw the match and its error (default hkmatch-demo.png)",
+    )
     _common(p)
     p.set_defaults(func=_cmd_demo)
 

@@ -29,7 +29,14 @@ import numpy as np
 
 from .shape import InputError, Shape, as_shape
 
-__all__ = ["VIEWS", "camera_frame", "correspondence", "error", "position_colors"]
+__all__ = [
+    "VIEWS",
+    "camera_frame",
+    "check_picture",
+    "correspondence",
+    "error",
+    "position_colors",
+]
 
 #: named views as (azimuth, elevation) in degrees about the source's camera frame
 VIEWS: dict[str, tuple[float, float]] = {
@@ -187,6 +194,21 @@ def camera_frame(shape: Shape) -> np.ndarray:
     right /= np.linalg.norm(right)
     toward = np.cross(right, up)
     return np.stack([right, up, toward])
+
+
+def _fit_rotation(moving: Any, fixed: Any) -> np.ndarray:
+    """Proper rotation ``R`` with ``R @ (moving_i - mean) ≈ c (fixed_i - mean)`` (Kabsch).
+
+    For drawing a target stored in another frame, from a correspondence known to be
+    right (a ground truth), never from the map being judged.
+    """
+    a = np.asarray(moving, dtype=np.float64)
+    b = np.asarray(fixed, dtype=np.float64)
+    a = a - a.mean(axis=0)
+    b = b - b.mean(axis=0)
+    U, _, Vt = np.linalg.svd(a.T @ b)
+    d = 1.0 if np.linalg.det(Vt.T @ U.T) >= 0 else -1.0
+    return np.asarray(Vt.T @ np.diag([1.0, 1.0, d]) @ U.T)
 
 
 def _view_rotation(az: float, el: float) -> np.ndarray:
@@ -440,12 +462,17 @@ def _error_values(target: Shape, errors: Any) -> np.ndarray:
 
 
 # -- figure ---------------------------------------------------------------------------
+def _label(role: str, name: str | None) -> str:
+    return role if not name or name == role else f"{role}: {name}"
+
+
 def _save(fig: Any, canvas_cls: Any, path: Path) -> None:
     canvas_cls(fig)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as fh:
             fig.savefig(fh, format="png", dpi=100)
+        os.chmod(tmp, 0o644)  # mkstemp makes the file private
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
@@ -481,6 +508,35 @@ def _grid(
     )
     rows = [[sc.image(az, el, scale, cell_w, img_h) for sc in scenes] for _, (az, el) in views]
     return scale, rows
+
+
+def _layout(
+    size: Any, n_views: int, with_errors: bool, with_title: bool
+) -> tuple[int, int, int, int, int]:
+    """Image size, cell size and title band of a correspondence picture (checked)."""
+    ncol = 3 if with_errors else 2
+    bar_w = 110 if with_errors else 0
+    top = _TITLE_PX if with_title else 0
+    W, H = _size(size, (480 * ncol + bar_w, 500 * n_views + top))
+    cell_w = (W - bar_w) // ncol
+    cell_h = (H - top) // n_views
+    if cell_w < 32 or cell_h < _TITLE_PX + 32:
+        raise InputError(f"`size` {W}x{H} is too small for {ncol} x {n_views} pictures")
+    return W, H, cell_w, cell_h, top
+
+
+def check_picture(
+    path: Any, *, views: Any = ("front", "back"), size: Any = None, errors: bool = False
+) -> None:
+    """Check the arguments of :func:`correspondence` before any expensive work.
+
+    Raises
+    ------
+    InputError
+        The path, views or size would be refused by :func:`correspondence`.
+    """
+    _out_path(path)
+    _layout(size, len(_views(views)), errors, False)
 
 
 def correspondence(
@@ -540,8 +596,7 @@ def correspondence(
     mp = _map(map, src.n_vertices, tgt.n_vertices)
     vw = _views(views)
     ncol = 2 if errors is None else 3
-    top = _TITLE_PX if title else 0
-    W, H = _size(size, (480 * ncol + (110 if errors is not None else 0), 500 * len(vw) + top))
+    W, H, cell_w, cell_h, top = _layout(size, len(vw), errors is not None, bool(title))
     err = None if errors is None else _error_values(tgt, errors)
     R = None if target_rotation is None else _rotation(target_rotation)
     Figure, Canvas = _matplotlib()
@@ -554,11 +609,6 @@ def correspondence(
     tcol, frac = _transfer(tgt, mp, scol, int(np.count_nonzero((mp >= 0) & used_s)))
     tframe = frame if R is None else frame @ R
     scenes = [_Scene(src, scol, frame), _Scene(tgt, tcol, tframe)]
-    bar_w = 110 if err is not None else 0
-    cell_w = (W - bar_w) // ncol
-    cell_h = (H - top) // len(vw)
-    if cell_w < 32 or cell_h < _TITLE_PX + 32:
-        raise InputError(f"`size` {W}x{H} is too small for {ncol} x {len(vw)} pictures")
     vmax = 0.0
     if err is not None:
         vmax = _vmax(err, None)
@@ -569,8 +619,8 @@ def correspondence(
     if title:
         fig.text(0.5, 1 - 5 / H, title, ha="center", va="top", fontsize=11)
     names = [
-        f"source {src.name or ''}".rstrip(),
-        f"target {tgt.name or ''} ({frac:.0%} of vertices hit)".replace("  ", " "),
+        _label("source", src.name),
+        f"{_label('target', tgt.name)} ({frac:.0%} of vertices hit)",
         "error on the target",
     ]
     for r, (vname, _) in enumerate(vw):
@@ -678,7 +728,7 @@ def error(
         fig.text(0.5, 1 - 5 / H, title, ha="center", va="top", fontsize=11)
     for i, (vname, (az, el)) in enumerate(vw):
         img = scene.image(az, el, scale, cell_w, cell_h - _TITLE_PX)
-        _panel(fig, img, i * cell_w, top + _TITLE_PX, f"{tgt.name or 'target'} · {vname}")
+        _panel(fig, img, i * cell_w, top + _TITLE_PX, f"{_label('error', tgt.name)} · {vname}")
     _colorbar(
         fig, err, vm, (len(vw) * cell_w + 20, top + _TITLE_PX + 10, 22, H - top - _TITLE_PX - 40)
     )
