@@ -392,8 +392,11 @@ def _transfer(
         if gap.size:
             hit_ids = np.flatnonzero(hit)
             d, j = cKDTree(target.V[hit_ids]).query(target.V[gap])
-            # farther than ~3 source vertex spacings from any image: not covered by the map
-            radius = 3.0 * np.sqrt(target.area / max(n_source_used, 1))
+            # grey only where the map leaves a large hole: farther than 0.1 sqrt(area)
+            # (the benchmark's error scale) and than ~3 source vertex spacings
+            radius = max(
+                3.0 * np.sqrt(target.area / max(n_source_used, 1)), 0.1 * np.sqrt(target.area)
+            )
             near = d <= radius
             col[gap[near]] = col[hit_ids[j[near]]]
     used_t = np.zeros(nt, dtype=bool)
@@ -555,8 +558,9 @@ def correspondence(
 
     Every target vertex takes the mean colour of the source vertices mapped to it; a
     vertex no source vertex maps to takes the colour of the nearest one that is hit,
-    unless that is farther than about three source vertex spacings: such vertices, and
-    source vertices mapped to -1, are grey.  A correct map gives the target the same
+    unless that is farther than ``0.1 sqrt(area)`` (and three source vertex spacings):
+    such vertices, and source vertices mapped to -1, are grey.  The target's title says
+    which fraction of its vertices the map hits.  A correct map gives the target the same
     colour pattern as the source; a left-right flip swaps the reds.
 
     Parameters
