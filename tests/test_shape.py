@@ -40,19 +40,24 @@ def test_load_keeps_file_vertex_ids(tmp_path, suffix):
     # a duplicate, coincident vertex that trimesh's default processing would merge:
     # vertex n is a copy of vertex F[0, 0] and takes its place in face 0
     n = len(V)
+    _orig_first = int(F[0, 0])
     V = np.vstack([V, V[F[0, 0]]])
     F = F.copy()
     F[0, 0] = n
     assert len(trimesh.Trimesh(V, F).vertices) == n  # (process=True merges it)
     path = _export(V, F, tmp_path / f"mesh{suffix}")
-    s = Shape.load(path)
+    with pytest.warns(ShapeWarning, match=r"1 vertices coincide with a vertex of lower id"):
+        s = Shape.load(path)
     assert s.n_vertices == n + 1
+    # ... and is welded for the computation only: it maps like the vertex it copies
+    assert s.representative[n] == _orig_first and s.referenced[n]
     np.testing.assert_allclose(s.V, V, rtol=0, atol=1e-6)
     np.testing.assert_array_equal(s.F, F)
     assert s.V.dtype == np.float64 and s.F.dtype == np.int64
     assert s.name == "mesh" and s.path == path
     # the path is accepted wherever a shape is
-    assert hkmatch.as_shape(str(path)).n_vertices == n + 1
+    with pytest.warns(ShapeWarning, match=r"coincide"):
+        assert hkmatch.as_shape(str(path)).n_vertices == n + 1
 
 
 def test_load_stl_rebuilds_shared_vertices(tmp_path):

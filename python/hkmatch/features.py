@@ -70,9 +70,13 @@ def features(
         raise InputError(f"`time` must be a positive finite number, got {time!r}")
     h = hks(sh, [t], spec)[:, 0]
     R = two_ring(sh).tocoo()
+    # welded copies of a vertex (same position, same signature) do not compete with
+    # it, and are never features themselves
+    own = sh.representative == np.arange(sh.n_vertices)
+    keep = own[R.col]
     ring_max = np.full(sh.n_vertices, -np.inf)
-    np.maximum.at(ring_max, R.row, h[R.col])
-    is_max = (h > ring_max) & sh.referenced
+    np.maximum.at(ring_max, R.row[keep], h[R.col[keep]])
+    is_max = (h > ring_max) & sh.referenced & own
     ids = np.flatnonzero(is_max)
     ids = ids[np.argsort(-h[ids], kind="stable")]
     if max_features is not None:

@@ -50,7 +50,8 @@ class Spectrum:
     evals : (k,) float64
         Eigenvalues, ascending, clipped at 0.
     evecs : (n, k) float64
-        M-orthonormal eigenvectors (rows of unreferenced vertices are zero).
+        M-orthonormal eigenvectors (rows of unreferenced vertices are zero; welded
+        copies repeat the row of the vertex they coincide with).
     n_zero : int
         Number of (numerically) zero eigenvalues: one per connected component.
     """
@@ -134,14 +135,54 @@ class Shape:
     label : str, optional
         How error messages and warnings name the shape (default: ``name``; the
         file path for :meth:`load`).
+    min_component_area : float
+        Connected components whose area is below this fraction of the total
+        are left out of the computation (default 0.01); the largest component
+        is always kept.  0 keeps every component.
+
+    Attributes
+    ----------
+    V : (n, 3) float64
+        The vertices as given (the file's own ids).
+    F : (m, 3) int64
+        The triangles as given.
+    referenced : (n,) bool
+        Vertices that take part in the match: used by a kept triangle of
+        non-zero area, directly or through a coincident vertex they were
+        welded to.  The others get zero eigenvector rows, are mapped to -1 as
+        a source and never chosen as a target.
+    representative : (n,) int64
+        The vertex each vertex is welded to (itself unless it coincides with a
+        vertex of lower id); every vertex maps like its representative.
+    area : float
+        Total area of the kept triangles (the surface the spectrum lives on).
 
     Notes
     -----
-    All spectral quantities refer to the shape scaled to total surface area 1,
-    so that time scales agree between shapes of different size.  Vertices that
-    no triangle references get zero rows in the eigenvectors; several connected
-    components are allowed (heat does not cross them).  Both cases warn with
-    :class:`ShapeWarning`.
+    All spectral quantities refer to the surface scaled to area 1, so that
+    time scales agree between shapes of different size.  Defects of scanned
+    and exported meshes are handled as follows, each with a
+    :class:`ShapeWarning` saying what was changed; ``V`` and ``F`` themselves
+    are never modified and vertex ids in and out are always the file's:
+
+    - *unreferenced vertices* and vertices used only by zero-area triangles
+      take no part (zero eigenvector rows; mapped to -1);
+    - *coincident vertices* (exactly equal positions, used by triangles, as
+      exporters write along texture seams) are welded for the computation:
+      the Laplacian is built on the welded surface and each copy gets the
+      eigenvector row of the lowest-id vertex at that position, so all copies
+      map alike and, as a target, the lowest id is chosen;
+    - *duplicate faces* (the same three vertices as an earlier face, in any
+      order; after welding) are ignored;
+    - *small connected components* (below ``min_component_area`` of the
+      total area, e.g. floating scan debris) are left out like unreferenced
+      vertices; the kept components are matched, heat not crossing them;
+    - *inconsistent winding* is made consistent per component (keeping the
+      winding of most of its area) for the vertex normals the orientation
+      test uses; non-orientable components are reported;
+    - *non-manifold* edges and vertices need no change: the cotangent
+      Laplacian sums the weights of every incident triangle;
+    - *boundaries and holes* get natural (Neumann) boundary conditions.
     """
 
     def __init__(
@@ -152,6 +193,7 @@ class Shape:
         name: str | None = None,
         cache_dir: str | os.PathLike[str] | None = None,
         label: str | None = None,
+        min_component_area: float = 0.01,
     ) -> None:
         label = label or name or "shape"
         self._label = label
@@ -161,22 +203,99 @@ class Shape:
         self.cache_dir = cache_dir
         self._spectra: dict[int, Spectrum] = {}
         self._derived: dict[str, Any] = {}
+        if not (
+            isinstance(min_component_area, (int, float, np.floating))
+            and 0 <= float(min_component_area) < 1
+        ):
+            raise InputError(
+                f"`min_component_area` must be a fraction in [0, 1), got {min_component_area!r}"
+            )
+        self.min_component_area = float(min_component_area)
         areas = face_areas(self.V, self.F)
-        self.area = float(areas.sum())
-        if not self.area > 0:
+        if not float(areas.sum()) > 0:
             raise InputError(f"{label}: the mesh has zero total area")
+        self._prepare(areas)
+
+    def _prepare(self, areas: np.ndarray) -> None:
+        """Weld coincident vertices, drop duplicate faces and small components; warn."""
+        n, label = self.n_vertices, self._label
+        degenerate = degenerate_faces(self.V, self.F)
+        self._n_degenerate = int(np.count_nonzero(degenerate))
         # vertices that only zero-area triangles use carry no mass: treat them as unused
-        referenced = np.zeros(self.n_vertices, dtype=bool)
-        referenced[self.F[~degenerate_faces(self.V, self.F)].ravel()] = True
-        self.referenced = referenced
-        n_unref = int(self.n_vertices - referenced.sum())
-        if n_unref:
+        used = np.zeros(n, dtype=bool)
+        used[self.F[~degenerate].ravel()] = True
+        n_unused = int(n - used.sum())
+        # weld vertices at exactly the same position to the lowest id among them
+        rep = np.arange(n, dtype=np.int64)
+        ids = np.flatnonzero(used)
+        _, first, inverse = np.unique(self.V[ids], axis=0, return_index=True, return_inverse=True)
+        rep[ids] = ids[first[inverse.reshape(-1)]]
+        n_welded = int(np.count_nonzero(rep[ids] != ids))
+        faces = rep[self.F[~degenerate]]
+        face_area = areas[~degenerate]
+        # duplicate faces: the same vertex set as an earlier face
+        key = np.sort(faces, axis=1)
+        _, keep_first = np.unique(key, axis=0, return_index=True)
+        keep_first.sort()
+        n_dup_faces = len(faces) - len(keep_first)
+        faces, face_area = faces[keep_first], face_area[keep_first]
+        # connected components of the welded surface, by area
+        m = len(faces)
+        rows = np.concatenate([faces[:, 0], faces[:, 1], faces[:, 2]])
+        cols = np.concatenate([faces[:, 1], faces[:, 2], faces[:, 0]])
+        graph = sp.coo_matrix((np.ones(3 * m, dtype=bool), (rows, cols)), shape=(n, n))
+        _, comp = csgraph.connected_components(graph, directed=False)
+        face_comp = comp[faces[:, 0]]
+        comp_area = np.bincount(face_comp, weights=face_area, minlength=int(comp.max()) + 1)
+        total = float(comp_area.sum())
+        keep_comp = comp_area >= self.min_component_area * total
+        keep_comp[int(np.argmax(comp_area))] = True
+        keep_comp &= comp_area > 0
+        kept_face = keep_comp[face_comp]
+        dropped = np.flatnonzero(~keep_comp & (comp_area > 0))
+        self._faces = np.ascontiguousarray(faces[kept_face])
+        self._face_comp = face_comp[kept_face]
+        self.area = float(face_area[kept_face].sum())
+        active = np.zeros(n, dtype=bool)
+        active[self._faces.ravel()] = True
+        self._active = active
+        self.representative = rep
+        self.referenced = active[rep]
+        self._modified = bool(n_welded or n_dup_faces or len(dropped))
+        if n_unused:
             warnings.warn(
-                f"{label}: {n_unref} vertices are referenced by no triangle of non-zero area; "
+                f"{label}: {n_unused} vertices are referenced by no triangle of non-zero area; "
                 "they get no "
                 "heat-kernel coordinates and are mapped to -1 (source) / never chosen (target)",
                 ShapeWarning,
-                stacklevel=2,
+                stacklevel=3,
+            )
+        if n_welded:
+            warnings.warn(
+                f"{label}: {n_welded} vertices coincide with a vertex of lower id and were "
+                "welded to it for the computation; each maps like the vertex it coincides "
+                "with (file ids are kept)",
+                ShapeWarning,
+                stacklevel=3,
+            )
+        if n_dup_faces:
+            warnings.warn(
+                f"{label}: {n_dup_faces} duplicate faces (the same three vertices as another "
+                "face) were ignored",
+                ShapeWarning,
+                stacklevel=3,
+            )
+        if len(dropped):
+            lost = np.isin(comp, dropped) & used
+            lost_faces = int(np.count_nonzero(~kept_face))
+            share = 100.0 * float(comp_area[dropped].sum()) / total
+            warnings.warn(
+                f"{label}: {len(dropped)} small connected components ({int(lost.sum())} "
+                f"vertices, {lost_faces} faces, {share:.2g} % of the area) were left out, "
+                f"being below `min_component_area`={self.min_component_area:g} of the "
+                f"area; their vertices are mapped to -1 (source) / never chosen (target)",
+                ShapeWarning,
+                stacklevel=3,
             )
 
     # -- construction ---------------------------------------------------------------
@@ -293,53 +412,118 @@ class Shape:
 
     @property
     def edges(self) -> np.ndarray:
-        """Unique undirected edges, (e, 2) int64 with ``edges[:, 0] < edges[:, 1]``."""
+        """Unique undirected edges of :meth:`adjacency`, (e, 2) int64, ``e[:, 0] < e[:, 1]``."""
         if "edges" not in self._derived:
-            e = np.concatenate([self.F[:, [0, 1]], self.F[:, [1, 2]], self.F[:, [2, 0]]])
-            e.sort(axis=1)
-            self._derived["edges"] = np.unique(e, axis=0)
+            a = sp.triu(self.adjacency(), k=1).tocoo()
+            e = np.c_[a.row, a.col].astype(np.int64)
+            self._derived["edges"] = e[np.lexsort((e[:, 1], e[:, 0]))]
         return self._derived["edges"]
 
     def adjacency(self) -> sp.csr_matrix:
-        """Vertex adjacency (edge graph), (n, n) boolean CSR."""
+        """Vertex adjacency (edge graph) of the surface the spectrum lives on, (n, n) bool CSR.
+
+        Vertices ``i`` and ``j`` are adjacent when their representatives share an
+        edge of a kept triangle, so welded copies have the neighbours of the
+        vertex they coincide with (and are not adjacent to it); vertices that take
+        no part (unreferenced, left-out components) have no neighbours.  On a
+        clean mesh this is the edge graph of ``F``.
+        """
         if "adj" not in self._derived:
-            e = self.edges
             n = self.n_vertices
-            a = sp.coo_matrix((np.ones(len(e), dtype=bool), (e[:, 0], e[:, 1])), shape=(n, n))
-            self._derived["adj"] = (a + a.T).tocsr()
+            Fw = self._faces
+            rows = np.concatenate([Fw[:, 0], Fw[:, 1], Fw[:, 2]])
+            cols = np.concatenate([Fw[:, 1], Fw[:, 2], Fw[:, 0]])
+            a = sp.coo_matrix((np.ones(len(rows), dtype=bool), (rows, cols)), shape=(n, n))
+            a = (a + a.T).tocsr()
+            if self._modified:
+                ref = np.flatnonzero(self.referenced)
+                P = sp.csr_matrix(
+                    (np.ones(len(ref), dtype=np.int32), (ref, self.representative[ref])),
+                    shape=(n, n),
+                )
+                a = (P @ a.astype(np.int32) @ P.T).astype(bool).tocsr()
+                a.setdiag(False)
+                a.eliminate_zeros()
+            a.sort_indices()
+            self._derived["adj"] = a
         return self._derived["adj"]
 
     def components(self) -> np.ndarray:
-        """Connected-component label of every vertex, (n,) int64."""
+        """Connected-component label of every vertex (of :meth:`adjacency`), (n,) int64."""
         if "comp" not in self._derived:
             _, labels = csgraph.connected_components(self.adjacency(), directed=False)
             self._derived["comp"] = labels.astype(np.int64)
         return self._derived["comp"]
 
+    def oriented_faces(self) -> np.ndarray:
+        """The kept (welded) triangles with their winding made consistent per component.
+
+        Faces sharing a manifold edge (exactly two triangles on it) must traverse
+        it in opposite directions; within each connected set of such faces, the
+        faces that disagree with most of the area are reversed.  Warns with
+        :class:`ShapeWarning` when some were, and when a component is not
+        orientable (a Möbius strip: no consistent winding exists).
+
+        Returns
+        -------
+        (m', 3) int64
+            Triangles in representative vertex ids (``m'`` ≤ ``m``: zero-area,
+            duplicate and left-out faces removed).
+        """
+        if "oriented" not in self._derived:
+            F, n_flip, n_bad = _orient(self._faces, face_areas(self.V, self._faces))
+            if n_flip:
+                warnings.warn(
+                    f"{self._label}: {n_flip} of {len(F)} faces were wound against their "
+                    "neighbours; the winding was made consistent per component for the "
+                    "vertex normals of the orientation test (F is unchanged)",
+                    ShapeWarning,
+                    stacklevel=3,
+                )
+            if n_bad:
+                warnings.warn(
+                    f"{self._label}: {n_bad} faces lie on non-orientable components; their "
+                    "normals, and so the orientation (flip) test there, are unreliable",
+                    ShapeWarning,
+                    stacklevel=3,
+                )
+            self._derived["oriented"] = F
+        return self._derived["oriented"]
+
     def vertex_normals(self) -> np.ndarray:
-        """Area-weighted unit vertex normals, (n, 3) float64, from the face winding."""
+        """Area-weighted unit vertex normals, (n, 3) float64, of :meth:`oriented_faces`.
+
+        Welded copies get the normal of their representative; vertices that take no
+        part get zero.
+        """
         if "normals" not in self._derived:
-            V, F = self.V, self.F
+            V, F = self.V, self.oriented_faces()
             fn = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
             vn = np.zeros_like(V)
             for c in range(3):
                 np.add.at(vn, F[:, c], fn)
+            vn = vn[self.representative]
             norm = np.linalg.norm(vn, axis=1, keepdims=True)
             self._derived["normals"] = vn / np.where(norm > 0, norm, 1.0)
         return self._derived["normals"]
 
     def laplacian(self) -> tuple[sp.csr_matrix, sp.dia_matrix]:
-        """Cotangent stiffness ``L`` and lumped mass ``M`` of the area-normalised shape."""
+        """Cotangent stiffness ``L`` and lumped mass ``M`` of the area-normalised shape.
+
+        Built on the kept, welded triangles: the rows and columns of vertices that
+        take no part, and of welded copies, are zero (their mass too).
+        """
         if "lap" not in self._derived:
             Vn = self.V_normalized
-            L, n_bad = cotangent_laplacian(Vn, self.F)
-            if n_bad:
+            if self._n_degenerate:
                 warnings.warn(
-                    f"{self._label}: {n_bad} zero-area triangles were skipped in the Laplacian",
+                    f"{self._label}: {self._n_degenerate} zero-area triangles were skipped "
+                    "in the Laplacian",
                     ShapeWarning,
                     stacklevel=2,
                 )
-            self._derived["lap"] = (L, mass_matrix(Vn, self.F))
+            L, _ = cotangent_laplacian(Vn, self._faces)
+            self._derived["lap"] = (L, mass_matrix(Vn, self._faces))
         return self._derived["lap"]
 
     # -- spectrum -------------------------------------------------------------------
@@ -349,6 +533,9 @@ class Shape:
         h.update(self.V.tobytes())
         h.update(b";F;")
         h.update(self.F.tobytes())
+        if self._modified:  # welded, deduplicated or left-out parts: another computation
+            h.update(b";welded;")
+            h.update(self._faces.tobytes())
         return h.hexdigest()[:32]
 
     def spectrum(
@@ -394,28 +581,22 @@ class Shape:
 
     def _compute_spectrum(self, k: int) -> Spectrum:
         L, M = self.laplacian()
-        ref = np.flatnonzero(self.referenced)
-        if len(ref) < self.n_vertices:
-            L = L[ref][:, ref]
-            M = sp.diags(M.diagonal()[ref])
-        n = L.shape[0]
-        if n <= _DENSE_LIMIT:
-            evals, evecs = scipy.linalg.eigh(L.toarray(), M.toarray(), subset_by_index=(0, k - 1))
-        else:
-            # shift-invert Lanczos around a small negative shift, so L - σM is positive
-            # definite; the shape has area 1, so σ is scale-free (λ_1 is O(10) there)
-            sigma = -1e-5
-            rng = np.random.default_rng(0)
-            v0 = rng.standard_normal(n)
-            evals, evecs = spla.eigsh(L.tocsc(), k=k, M=M.tocsc(), sigma=sigma, which="LM", v0=v0)
+        act = np.flatnonzero(self._active)
+        if len(act) < self.n_vertices:
+            L = L[act][:, act]
+            M = sp.diags(M.diagonal()[act])
+        evals, evecs = _eigensolve(L, M, k, self._label)
         order = np.argsort(evals)
         evals = np.clip(evals[order], 0.0, None)
         evecs = evecs[:, order]
-        if len(ref) < self.n_vertices:
+        if len(act) < self.n_vertices:
             full = np.zeros((self.n_vertices, k))
-            full[ref] = evecs
+            full[act] = evecs
+            # welded copies take the row of their representative
+            copies = np.flatnonzero(self.referenced & ~self._active)
+            full[copies] = full[self.representative[copies]]
             evecs = full
-        n_comp = int(np.unique(self.components()[ref]).size)
+        n_comp = int(np.unique(self._face_comp).size)
         if n_comp > 1:
             warnings.warn(
                 f"{self._label}: the mesh has {n_comp} connected components; heat "
@@ -428,6 +609,68 @@ class Shape:
         tol = 1e-8 * max(float(evals[-1]), 1.0)
         n_zero = max(int(np.count_nonzero(evals <= tol)), min(n_comp, k))
         return Spectrum(evals, np.ascontiguousarray(evecs), n_zero)
+
+
+def _eigensolve(
+    L: sp.spmatrix, M: sp.spmatrix, k: int, label: str
+) -> tuple[np.ndarray, np.ndarray]:
+    """The ``k`` smallest pairs of ``L φ = λ M φ`` (dense below ``_DENSE_LIMIT``)."""
+    n = L.shape[0]
+    if n <= _DENSE_LIMIT:
+        return scipy.linalg.eigh(L.toarray(), M.toarray(), subset_by_index=(0, k - 1))
+    # shift-invert Lanczos around a small negative shift, so L - σM is positive
+    # definite; the shape has area 1, so σ is scale-free (λ_1 is O(10) there)
+    sigma = -1e-5
+    rng = np.random.default_rng(0)
+    v0 = rng.standard_normal(n)
+    return spla.eigsh(L.tocsc(), k=k, M=M.tocsc(), sigma=sigma, which="LM", v0=v0)
+
+
+def _orient(F: np.ndarray, areas: np.ndarray) -> tuple[np.ndarray, int, int]:
+    """Consistent winding per edge-connected set of faces; see :meth:`Shape.oriented_faces`.
+
+    Returns the re-wound faces, how many were reversed and how many lie on
+    non-orientable parts (left as they were).
+    """
+    m = len(F)
+    if m == 0:
+        return F, 0, 0
+    # half-edges a -> b of every face, keyed by the undirected edge
+    a = F.reshape(-1)
+    b = F[:, [1, 2, 0]].reshape(-1)
+    face = np.repeat(np.arange(m), 3)
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    forward = a < b
+    order = np.lexsort((hi, lo))
+    lo, hi, face, forward = lo[order], hi[order], face[order], forward[order]
+    start = np.r_[True, (lo[1:] != lo[:-1]) | (hi[1:] != hi[:-1])]
+    gid = np.cumsum(start) - 1
+    size = np.bincount(gid)
+    first = np.flatnonzero(start)
+    pair = first[size[gid[first]] == 2]  # manifold edges: exactly two faces
+    f, g = face[pair], face[pair + 1]
+    same = forward[pair] == forward[pair + 1]  # traversed the same way: inconsistent
+    # signed graph on 2m nodes (face, face reversed): consistent neighbours join
+    # f~g and f'~g', inconsistent ones f~g' and f'~g
+    u = np.concatenate([f, f + m])
+    v = np.concatenate([np.where(same, g + m, g), np.where(same, g, g + m)])
+    G = sp.coo_matrix((np.ones(len(u), dtype=bool), (u, v)), shape=(2 * m, 2 * m))
+    _, lab = csgraph.connected_components(G, directed=False)
+    # edge-connected face sets (ignoring winding)
+    H = sp.coo_matrix((np.ones(len(f), dtype=bool), (f, g)), shape=(m, m))
+    _, comp = csgraph.connected_components(H, directed=False)
+    bad_comp = np.zeros(int(comp.max()) + 1, dtype=bool)
+    bad_comp[comp[lab[:m] == lab[m:]]] = True
+    root = np.zeros(len(bad_comp), dtype=np.int64)
+    root[comp[::-1]] = np.arange(m)[::-1]  # the first face of every set
+    rel = lab[:m] != lab[root[comp]]  # wound against the set's first face
+    flipped_area = np.bincount(comp, weights=np.where(rel, areas, 0.0), minlength=len(root))
+    kept_area = np.bincount(comp, weights=np.where(rel, 0.0, areas), minlength=len(root))
+    flip = rel ^ (flipped_area > kept_area)[comp]
+    flip &= ~bad_comp[comp]
+    out = F.copy()
+    out[flip] = out[flip][:, ::-1]
+    return out, int(np.count_nonzero(flip)), int(np.count_nonzero(bad_comp[comp]))
 
 
 #: bytes read from the start of a file to check its header
@@ -597,7 +840,7 @@ def _check_k(k: Any, shape: Shape) -> int:
     if isinstance(k, bool) or not isinstance(k, (int, np.integer)):
         raise InputError(f"`k` must be an integer, got {k!r}")
     k = int(k)
-    n_ref = int(shape.referenced.sum())
+    n_ref = int(shape._active.sum())
     if k < 2:
         raise InputError(f"`k` must be at least 2, got {k}")
     if k >= n_ref:
@@ -672,15 +915,38 @@ def as_shape(obj: Any, name: str = "shape", **kwargs: Any) -> Shape:
 
 
 def outward_normals(shape: Shape) -> np.ndarray:
-    """Vertex normals oriented so that the enclosed (signed) volume is positive.
+    """Vertex normals oriented so that every component encloses a positive volume.
 
-    A mesh whose triangles are wound inwards would otherwise report mirrored
-    orientations; for open meshes the signed volume about the centroid still
-    tells the dominant winding.
+    The winding is first made consistent per component (:meth:`Shape.oriented_faces`);
+    a component wound inwards would otherwise report mirrored orientations.  For
+    open components the signed volume about the component's centroid still tells
+    the dominant winding.
     """
     if "outward" not in shape._derived:
-        V, F = shape.V - shape.V.mean(axis=0), shape.F
-        vol = float(np.einsum("ij,ij->i", V[F[:, 0]], np.cross(V[F[:, 1]], V[F[:, 2]])).sum())
+        F = shape.oriented_faces()
         n = shape.vertex_normals()
-        shape._derived["outward"] = -n if vol < 0 else n
+        comp = shape._face_comp
+        n_comp = int(comp.max()) + 1 if len(comp) else 0
+        # centroid of each component's vertices, then its signed volume about it
+        vcomp = np.full(shape.n_vertices, -1, dtype=np.int64)
+        vcomp[F.ravel()] = np.repeat(comp, 3)
+        act = np.flatnonzero(vcomp >= 0)
+        cnt = np.bincount(vcomp[act], minlength=n_comp).astype(np.float64)
+        cen = (
+            np.stack(
+                [
+                    np.bincount(vcomp[act], weights=shape.V[act, c], minlength=n_comp)
+                    for c in range(3)
+                ],
+                axis=1,
+            )
+            / np.maximum(cnt, 1.0)[:, None]
+        )
+        P = shape.V[F] - cen[comp][:, None, :]
+        vol = np.einsum("ij,ij->i", P[:, 0], np.cross(P[:, 1], P[:, 2]))
+        sign = np.where(np.bincount(comp, weights=vol, minlength=n_comp) < 0, -1.0, 1.0)
+        vsign = np.ones(shape.n_vertices)
+        rc = vcomp[shape.representative]
+        vsign[rc >= 0] = sign[rc[rc >= 0]]
+        shape._derived["outward"] = n * vsign[:, None]
     return shape._derived["outward"]

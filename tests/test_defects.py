@@ -1,0 +1,293 @@
+"""Defective but usable meshes: each defect has a documented behaviour, a warning where
+something was changed, and a match that stays as good as on the clean mesh.
+
+The defective sources are built from the articulated test figure (``defect_meshes.py``);
+the target is always a permuted copy of the clean figure, so the truth is exact.
+"""
+
+from __future__ import annotations
+
+import hkmatch
+import numpy as np
+import pytest
+import scipy.sparse as sp
+import trimesh
+from conftest import K_FIGURE, icosphere, permuted_copy, quiet_shape
+from defect_meshes import (
+    bowtie,
+    duplicate_faces,
+    duplicated_random,
+    duplicated_seam,
+    flipped_winding,
+    floating_tetrahedron,
+    nonmanifold_fin,
+)
+from hkmatch import InputError, Shape, ShapeWarning
+from hkmatch.shape import outward_normals
+
+
+@pytest.fixture(scope="module")
+def clean(figure_pair):
+    V, F = figure_pair.source
+    return V, F
+
+
+@pytest.fixture(scope="module")
+def clean_exact(figure_match, figure_permuted):
+    """Exact fraction of the automatic match of the clean figure to its permuted copy."""
+    return float(np.mean(figure_match.map == figure_permuted[1]))
+
+
+def _shape(V, F, *expected, **kwargs) -> Shape:
+    """Shape(V, F), asserting that ShapeWarnings containing each of ``expected`` came."""
+    with pytest.warns(ShapeWarning) as rec:
+        s = Shape(V, F, **kwargs)
+    text = " | ".join(str(w.message) for w in rec)
+    for what in expected:
+        assert what in text, text
+    return s
+
+
+def _exact(m, src, truth, n):
+    """Exact fraction over the source's referenced vertices; vertex n + i copies i."""
+    ref = np.flatnonzero(src.referenced)
+    return float(np.mean(m.map[ref] == truth[ref % n]))
+
+
+# -- coincident (duplicated) vertices --------------------------------------------------
+def test_seam_duplicates_are_welded(clean, figure_source):
+    V, F = clean
+    n = len(V)
+    V2, F2 = duplicated_seam(V, F)
+    with pytest.warns(ShapeWarning) as rec:
+        s = Shape(V2, F2, name="seam")
+    msgs = " | ".join(str(w.message) for w in rec)
+    seam = np.intersect1d(F2[F2 < n], F2[F2 >= n] - n)  # vertices used by both sides
+    assert f"{len(seam)} vertices coincide with a vertex of lower id and were welded" in msgs
+    unused = n - len(np.unique(F2[F2 < n])) + n - len(np.unique(F2[F2 >= n]))
+    assert f"{unused} vertices are referenced by no triangle" in msgs
+    assert "connected components" not in msgs  # welded back into one surface
+    # file ids stay; every used copy maps through the lowest id at its position
+    assert s.n_vertices == 2 * n and np.array_equal(s.F, F2)
+    np.testing.assert_array_equal(s.representative[n + seam], seam)
+    used = np.unique(F2)
+    assert s.referenced[used].all() and s.referenced.sum() == len(used)
+    # the welded surface has the clean spectrum; copies repeat their representative's row
+    spec, ref = s.spectrum(20), figure_source.spectrum(20)
+    np.testing.assert_allclose(spec.evals, ref.evals, rtol=1e-6, atol=1e-8)
+    assert spec.n_zero == 1
+    np.testing.assert_array_equal(spec.evecs[n + seam], spec.evecs[seam])
+    L, M = s.laplacian()
+    assert abs(L[n + seam]).sum() == 0 and np.all(M.diagonal()[n + seam] == 0)
+    # the adjacency is that of the welded surface, in file ids
+    A = s.adjacency()
+    assert (A != A.T).nnz == 0
+    i = int(seam[0])
+    nb = set(s.representative[A[n + i].indices].tolist())
+    assert nb == set(figure_source.adjacency()[i].indices.tolist())
+
+
+@pytest.mark.parametrize("make", [duplicated_seam, duplicated_random], ids=["seam", "random"])
+def test_duplicated_vertices_match_as_the_clean_mesh(clean, figure_permuted, clean_exact, make):
+    V, F = clean
+    n = len(V)
+    target, truth = figure_permuted
+    s = _shape(*make(V, F), "welded", name="dup")
+    m = hkmatch.match(s, target, k=K_FIGURE)  # (0 % exact before welding)
+    assert _exact(m, s, truth, n) >= clean_exact - 0.01
+    np.testing.assert_array_equal(m.map[~s.referenced], -1)
+    # copies of one vertex map alike
+    used = np.flatnonzero(s.referenced)
+    np.testing.assert_array_equal(m.map[used], m.map[s.representative[used]])
+
+
+def test_duplicated_target_vertices_choose_the_lowest_id(clean, figure_source, figure_pair):
+    V2, F2, truth = permuted_copy(*clean, seed=7)
+    t = _shape(*duplicated_seam(V2, F2), "welded", name="dup-target")
+    m = hkmatch.match(figure_source, t, k=K_FIGURE)
+    assert np.all(t.referenced[m.map])  # never an unused copy
+    assert np.all(t.representative[m.map] == m.map)  # never a welded copy
+    same_place = np.all(t.V[m.map] == V2[truth], axis=1)
+    assert np.mean(same_place) >= 0.95
+
+
+def test_unreferenced_coincident_vertex_is_not_welded(clean):
+    # a copy that no triangle uses stays unreferenced (mapped to -1)
+    V, F = clean
+    with pytest.warns(ShapeWarning, match=r"1 vertices are referenced by no triangle"):
+        s = Shape(np.vstack([V, V[:1]]), F)
+    assert not s.referenced[-1] and s.representative[-1] == len(V)
+
+
+# -- duplicate faces -------------------------------------------------------------------
+def test_duplicate_faces_are_ignored(clean, figure_source, figure_permuted, clean_exact):
+    V, F = clean
+    V2, F2 = duplicate_faces(V, F)
+    with pytest.warns(ShapeWarning, match=rf"{len(F2) - len(F)} duplicate faces .* ignored"):
+        s = Shape(V2, F2, name="dupf")
+    assert s.area == pytest.approx(figure_source.area)
+    L, M = s.laplacian()
+    L0, M0 = figure_source.laplacian()
+    assert abs(L - L0).max() < 1e-12
+    np.testing.assert_allclose(M.diagonal(), M0.diagonal(), rtol=1e-12)
+    m = hkmatch.match(s, figure_permuted[0], k=K_FIGURE)  # (5 % exact on a 5k cat before)
+    assert _exact(m, s, figure_permuted[1], len(V)) >= clean_exact - 0.01
+
+
+# -- connected components --------------------------------------------------------------
+def test_floating_piece_is_left_out(clean, figure_source, figure_permuted, clean_exact):
+    V, F = clean
+    n = len(V)
+    V2, F2 = floating_tetrahedron(V, F)
+    with pytest.warns(ShapeWarning) as rec:
+        s = Shape(V2, F2, name="debris")
+    (msg,) = [str(w.message) for w in rec]
+    assert "1 small connected components (4 vertices, 4 faces, " in msg
+    assert "`min_component_area`=0.01" in msg and "mapped to -1" in msg
+    assert not s.referenced[n:].any() and s.referenced[:n].all()
+    assert s.area == pytest.approx(figure_source.area)  # normalised on the kept surface
+    spec = s.spectrum(K_FIGURE)  # one component left: no warning
+    assert spec.n_zero == 1
+    np.testing.assert_array_equal(spec.evecs[n:], 0.0)
+    m = hkmatch.match(s, figure_permuted[0], k=K_FIGURE)  # (0 % exact before)
+    np.testing.assert_array_equal(m.map[n:], -1)
+    assert np.mean(m.map[:n] == figure_permuted[1]) >= clean_exact - 0.01
+    # the piece's vertices are refused as landmarks like unreferenced vertices
+    with pytest.raises(InputError, match=rf"source vertex {n}, which no triangle references"):
+        hkmatch.match(s, figure_permuted[0], k=K_FIGURE, landmarks=[(n, 0)])
+
+
+def test_min_component_area_keeps_or_drops(clean):
+    V, F = clean
+    V2, F2 = floating_tetrahedron(V, F)
+    s = Shape(V2, F2, min_component_area=0)  # keep everything: no change, no warning
+    assert s.referenced.all()
+    with pytest.warns(ShapeWarning, match=r"2 connected components"):
+        assert s.spectrum(20).n_zero == 2
+    # two equal spheres: both kept at any threshold below 1/2
+    Vs, Fs = icosphere(2)
+    both = Shape(np.vstack([Vs, Vs + 3.0]), np.vstack([Fs, Fs + len(Vs)]), min_component_area=0.4)
+    assert both.referenced.all()
+    # a sphere and a small one: the small one goes at 0.3 of the area, not at 0.1
+    small = (np.vstack([Vs, 0.5 * Vs + 3.0]), np.vstack([Fs, Fs + len(Vs)]))
+    assert Shape(*small, min_component_area=0.1).referenced.all()
+    with pytest.warns(ShapeWarning, match=r"1 small connected components \(162 vertices"):
+        assert Shape(*small, min_component_area=0.3).referenced.sum() == len(Vs)
+    for bad in (-0.1, 1.0, "big", None):
+        with pytest.raises(InputError, match=r"`min_component_area` must be a fraction"):
+            Shape(Vs, Fs, min_component_area=bad)
+
+
+# -- winding ---------------------------------------------------------------------------
+def test_inconsistent_winding_is_fixed_for_the_normals(
+    clean, figure_source, figure_permuted, clean_exact
+):
+    V, F = clean
+    V2, F2 = flipped_winding(V, F)
+    n_flipped = int(np.count_nonzero(np.any(F2 != F, axis=1)))
+    s = Shape(V2, F2, name="flipped")  # nothing changes for the spectrum: no warning yet
+    with pytest.warns(ShapeWarning, match=rf"{n_flipped} of {len(F)} faces were wound against"):
+        N = outward_normals(s)
+    assert np.array_equal(s.F, F2)  # the file's faces are kept
+    assert trimesh.Trimesh(V, s.oriented_faces(), process=False).is_winding_consistent
+    np.testing.assert_allclose(N, outward_normals(figure_source), atol=1e-12)
+    m = hkmatch.match(s, figure_permuted[0], k=K_FIGURE)
+    assert m.orientation > 0.5
+    assert np.mean(m.map == figure_permuted[1]) >= clean_exact - 0.01
+
+
+def test_mostly_flipped_winding_keeps_the_majority_then_points_outwards(clean, figure_source):
+    V, F = clean
+    V2, F2 = flipped_winding(V, F, fraction=0.8, seed=1)
+    s = Shape(V2, F2)
+    with pytest.warns(ShapeWarning, match=r"faces were wound against their neighbours"):
+        N = outward_normals(s)
+    # most faces were reversed, so the consistent winding points inwards: the signed
+    # volume turns the normals outwards again
+    np.testing.assert_allclose(N, outward_normals(figure_source), atol=1e-12)
+
+
+def test_inward_wound_mesh_needs_no_change(clean, figure_source):
+    V, F = clean
+    s = Shape(V, F[:, ::-1])
+    np.testing.assert_allclose(outward_normals(s), outward_normals(figure_source), atol=1e-12)
+
+
+def test_orientation_is_per_component():
+    # two spheres, the second wound inwards: each points outwards on its own
+    Vs, Fs = icosphere(2)
+    V = np.vstack([Vs, Vs + 3.0])
+    s = Shape(V, np.vstack([Fs, Fs[:, ::-1] + len(Vs)]))
+    N = outward_normals(s)
+    centre = np.where(np.arange(len(V))[:, None] < len(Vs), 0.0, 3.0)
+    assert np.all(np.einsum("ij,ij->i", N, V - centre) > 0.9)
+
+
+def _moebius(n: int = 40) -> tuple[np.ndarray, np.ndarray]:
+    t = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    V = []
+    for w in (-0.3, 0.3):
+        V.append(
+            np.c_[
+                (1 + w * np.cos(t / 2)) * np.cos(t),
+                (1 + w * np.cos(t / 2)) * np.sin(t),
+                w * np.sin(t / 2),
+            ]
+        )
+    V = np.vstack(V)
+    F = []
+    for i in range(n):
+        j = (i + 1) % n
+        a, b = i, i + n  # the inner/outer rows swap where the strip closes
+        c, d = (j, j + n) if j else (n, 0)
+        F += [(a, c, b), (b, c, d)]
+    return V, np.array(F)
+
+
+def test_non_orientable_component_is_reported():
+    V, F = _moebius()
+    s = Shape(V, F, name="moebius")
+    with pytest.warns(ShapeWarning, match=rf"{len(F)} faces lie on non-orientable components"):
+        s.vertex_normals()
+
+
+# -- non-manifold ----------------------------------------------------------------------
+@pytest.mark.parametrize("make", [nonmanifold_fin, bowtie], ids=["fin", "bowtie"])
+def test_non_manifold_parts_are_used_as_they_are(clean, figure_permuted, make):
+    V, F = clean
+    n = len(V)
+    V2, F2 = make(V, F)
+    s = Shape(V2, F2)  # nothing to change: no warning
+    assert s.referenced.all()
+    spec = s.spectrum(K_FIGURE)
+    assert np.all(np.isfinite(spec.evecs)) and spec.n_zero == 1
+    L, _ = s.laplacian()
+    assert abs(L - L.T).max() < 1e-12 and sp.linalg.eigsh(L, 1, which="SA")[0][0] > -1e-9
+    m = hkmatch.match(s, figure_permuted[0], k=K_FIGURE)
+    err = hkmatch.geodesic_error(figure_permuted[0], m.map[:n], figure_permuted[1])
+    assert float(np.mean(err)) < 0.01
+
+
+def test_defects_together(clean, figure_permuted, clean_exact):
+    # a seam, a floating piece, duplicate faces and flipped faces in one file
+    V, F = clean
+    n = len(V)
+    V2, F2 = duplicated_seam(*flipped_winding(V, F))
+    V3, F3 = floating_tetrahedron(V2, F2)
+    F3 = np.vstack([F3, F3[:50]])
+    with pytest.warns(ShapeWarning) as rec:
+        s = Shape(V3, F3, name="scan")
+        m = hkmatch.match(s, figure_permuted[0], k=K_FIGURE)
+    text = " | ".join(str(w.message) for w in rec)
+    for what in ("welded", "50 duplicate faces", "small connected components", "wound against"):
+        assert what in text
+    ref = np.flatnonzero(s.referenced)
+    assert ref.max() < 2 * n
+    assert float(np.mean(m.map[ref] == figure_permuted[1][ref % n])) >= clean_exact - 0.01
+    np.testing.assert_array_equal(m.map[2 * n :], -1)
+
+
+def test_quiet_shape_still_welds(clean):
+    V, F = clean
+    s = quiet_shape(*duplicated_seam(V, F))
+    assert (s.representative != np.arange(s.n_vertices))[s.referenced].any()
