@@ -32,6 +32,7 @@ MAX_BYTES = 1 << 20
 
 
 def main(path: str) -> int:
+    """Check the sdist at `path`; print the problems and return 1, or 0."""
     with tarfile.open(path) as tar:
         members = [m for m in tar.getmembers() if m.isfile()]
     names = {str(PurePosixPath(*PurePosixPath(m.name).parts[1:])): m for m in members}
