@@ -611,19 +611,118 @@ class Shape:
         return Spectrum(evals, np.ascontiguousarray(evecs), n_zero)
 
 
+#: shift of the shift-invert eigensolve, and the safer one of its retry (area-1 shape,
+#: where λ_1 is O(10)); a larger |σ| keeps ``L - σM`` further from singular
+_SIGMA = -1e-5
+_SIGMA_RETRY = -1e-2
+
+
+def eigensolve_bytes(n: int, k: int) -> int:
+    """Estimated peak memory (bytes) of the sparse eigensolve of ``n`` vertices, ``k`` pairs.
+
+    Fitted on this project's machine (scipy ``eigsh`` shift-invert, SuperLU):
+    the factor of ``L - σM`` grows a little faster than ``n`` (about
+    ``1000 + 250 log2(n / 1000)`` bytes per vertex), the Lanczos basis and the
+    eigenvectors take about ``32 k`` bytes per vertex.  Measured peaks above the
+    Laplacian: 47, 200 and 940 MiB at 10k, 41k and 164k vertices (k = 100; 112
+    MiB at 41k, k = 30); the estimate gives 49, 216, 944 and 129 MiB.
+    """
+    per_vertex = 1000.0 + 250.0 * max(float(np.log2(max(n, 1) / 1000.0)), 0.0) + 32.0 * k
+    return int(n * per_vertex)
+
+
+def available_memory() -> int | None:
+    """``MemAvailable`` of ``/proc/meminfo`` in bytes (None where it cannot be read)."""
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
+
+
+def _check_memory(n: int, k: int, label: str) -> None:
+    """Refuse an eigensolve that would not fit in the available memory (before it starts)."""
+    need = eigensolve_bytes(n, k)
+    have = available_memory()
+    if have is None or need <= have:
+        return
+    fits = next((kk for kk in range(k - 1, 1, -1) if eigensolve_bytes(n, kk) <= have), None)
+    hint = (
+        f"use a smaller `k` (k={fits} would need {_size(eigensolve_bytes(n, fits))})"
+        if fits is not None
+        else "even k=2 does not fit: use a coarser mesh (decimate it) or more memory"
+    )
+    raise InputError(
+        f"{label}: the eigensolve of {n} vertices with k={k} needs about "
+        f"{_size(need)} but only {_size(have)} of memory are available; {hint}"
+    )
+
+
+def _size(n_bytes: float) -> str:
+    """A byte count for messages: ``'3.2 GiB'``, ``'740 MiB'``."""
+    if n_bytes >= 2.0**30:
+        return f"{n_bytes / 2.0**30:.1f} GiB"
+    return f"{n_bytes / 2.0**20:.0f} MiB" if n_bytes >= 2.0**20 else f"{n_bytes / 1024:.0f} KiB"
+
+
 def _eigensolve(
     L: sp.spmatrix, M: sp.spmatrix, k: int, label: str
 ) -> tuple[np.ndarray, np.ndarray]:
-    """The ``k`` smallest pairs of ``L φ = λ M φ`` (dense below ``_DENSE_LIMIT``)."""
+    """The ``k`` smallest pairs of ``L φ = λ M φ`` (dense below ``_DENSE_LIMIT``).
+
+    A failure (no convergence, a singular factorisation) is retried once with a
+    safer setting (a larger shift and more Lanczos vectors and iterations; for
+    the dense solver the symmetrically scaled standard problem), then reported
+    as an :class:`InputError` naming the shape.
+    """
     n = L.shape[0]
+    errors: list[str] = []
     if n <= _DENSE_LIMIT:
-        return scipy.linalg.eigh(L.toarray(), M.toarray(), subset_by_index=(0, k - 1))
-    # shift-invert Lanczos around a small negative shift, so L - σM is positive
-    # definite; the shape has area 1, so σ is scale-free (λ_1 is O(10) there)
-    sigma = -1e-5
+        try:
+            return scipy.linalg.eigh(L.toarray(), M.toarray(), subset_by_index=(0, k - 1))
+        except (np.linalg.LinAlgError, ValueError) as exc:
+            errors.append(f"{type(exc).__name__}: {exc}")
+        try:
+            d = 1.0 / np.sqrt(M.diagonal())
+            A = d[:, None] * L.toarray() * d[None, :]
+            w, psi = scipy.linalg.eigh((A + A.T) / 2, subset_by_index=(0, k - 1))
+            if np.all(np.isfinite(w)) and np.all(np.isfinite(psi)):
+                return w, d[:, None] * psi
+            errors.append("non-finite eigenpairs")
+        except (np.linalg.LinAlgError, ValueError, FloatingPointError) as exc:
+            errors.append(f"{type(exc).__name__}: {exc}")
+        raise InputError(
+            f"{label}: the eigensolver failed for k={k} ({'; then '.join(errors)}); check the "
+            "mesh for tiny components or degenerate triangles"
+        )
+    _check_memory(n, k, label)
     rng = np.random.default_rng(0)
     v0 = rng.standard_normal(n)
-    return spla.eigsh(L.tocsc(), k=k, M=M.tocsc(), sigma=sigma, which="LM", v0=v0)
+    Lc, Mc = L.tocsc(), M.tocsc()
+    attempts = [
+        {"sigma": _SIGMA},
+        {"sigma": _SIGMA_RETRY, "ncv": min(n - 1, max(4 * k + 1, 40)), "maxiter": 100 * n},
+    ]
+    for opts in attempts:
+        # shift-invert Lanczos around a small negative shift, so L - σM is positive
+        # definite; the shape has area 1, so σ is scale-free (λ_1 is O(10) there)
+        try:
+            evals, evecs = spla.eigsh(Lc, k=k, M=Mc, which="LM", v0=v0, **opts)
+        except (spla.ArpackNoConvergence, spla.ArpackError, RuntimeError, ValueError) as exc:
+            errors.append(
+                f"σ={opts['sigma']:g}: {type(exc).__name__}: {' '.join(str(exc).split())}"
+            )
+            continue
+        if np.all(np.isfinite(evals)) and np.all(np.isfinite(evecs)):
+            return evals, evecs
+        errors.append(f"σ={opts['sigma']:g}: non-finite eigenpairs")
+    raise InputError(
+        f"{label}: the eigensolver failed for k={k} ({'; then '.join(errors)}); try a smaller "
+        "`k`, or check the mesh for tiny components or degenerate triangles"
+    )
 
 
 def _orient(F: np.ndarray, areas: np.ndarray) -> tuple[np.ndarray, int, int]:
