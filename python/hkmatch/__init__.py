@@ -6,7 +6,7 @@ eigensolve; a multithreaded Rust core (``hkmatch._core``) runs the landmark
 search and the exact L∞ nearest-neighbour propagation.
 """
 
-from . import datasets, evaluate, plot
+from . import _core, datasets, evaluate, plot
 from ._core import __version__
 from ._core import linf_nearest as _linf_nearest
 from .evaluate import geodesic_error
@@ -36,6 +36,35 @@ __all__ = [
     "plot",
     "symmetry",
 ]
+
+
+def _warn_if_stale_core() -> None:
+    """Warn when a newer build of ``_core`` sits beside the one Python loaded.
+
+    In a source tree (``pip install -e .``) a version-specific ``_core.cpython-3XY-*.so``
+    left from an earlier build is preferred by Python to a newer ``_core.abi3.so``.
+    """
+    import glob
+    import os
+    import warnings
+
+    here = os.path.dirname(os.path.abspath(__file__))
+    builds = glob.glob(os.path.join(here, "_core.*.so")) + glob.glob(
+        os.path.join(here, "_core*.pyd")
+    )
+    loaded = os.path.abspath(getattr(_core, "__file__", "") or "")
+    if len(builds) > 1 and loaded in builds:
+        newest = max(builds, key=os.path.getmtime)
+        if os.path.getmtime(newest) > os.path.getmtime(loaded):
+            warnings.warn(
+                f"hkmatch: Python loaded {os.path.basename(loaded)} but the newer build "
+                f"{os.path.basename(newest)} is beside it; delete the stale file",
+                RuntimeWarning,
+                stacklevel=2,
+            )
+
+
+_warn_if_stale_core()
 
 
 def linf_nearest(query, data, weights=None, threads=None):  # type: ignore[no-untyped-def]

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import os
 import tempfile
+import weakref
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Union
@@ -156,15 +157,36 @@ def _rotation(R: Any) -> np.ndarray:
 
 
 # -- geometry -------------------------------------------------------------------------
-def _vertex_areas(shape: Shape) -> np.ndarray:
+#: per Shape: (V, F) it was computed from, vertex areas, used-vertex ids, centre
+_GEOMETRY: weakref.WeakKeyDictionary[Shape, tuple[Any, ...]] = weakref.WeakKeyDictionary()
+
+
+def _geometry(shape: Shape) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Vertex areas, ids of the vertices some triangle uses, area-weighted centre."""
+    hit = _GEOMETRY.get(shape)
+    if hit is not None and hit[0] is shape.V and hit[1] is shape.F:
+        return hit[2], hit[3], hit[4]
     V, F = shape.V, shape.F
     a = 0.5 * np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1)
-    return np.bincount(F.ravel(), weights=np.repeat(a / 3.0, 3), minlength=shape.n_vertices)
+    w = np.bincount(F.ravel(), weights=np.repeat(a / 3.0, 3), minlength=shape.n_vertices)
+    mask = np.zeros(shape.n_vertices, dtype=bool)
+    mask[F.ravel()] = True
+    used = np.flatnonzero(mask)
+    centre = np.asarray((V * w[:, None]).sum(axis=0) / w.sum())
+    _GEOMETRY[shape] = (V, F, w, used, centre)
+    return w, used, centre
+
+
+def _vertex_areas(shape: Shape) -> np.ndarray:
+    return _geometry(shape)[0]
 
 
 def _centre(shape: Shape) -> np.ndarray:
-    w = _vertex_areas(shape)
-    return np.asarray((shape.V * w[:, None]).sum(axis=0) / w.sum())
+    return _geometry(shape)[2]
+
+
+def _used(shape: Shape) -> np.ndarray:
+    return _geometry(shape)[1]
 
 
 def camera_frame(shape: Shape) -> np.ndarray:
@@ -320,13 +342,13 @@ class _Scene:
         return np.asarray(self.X @ _view_rotation(az, el).T)
 
     def extent(self, az: float, el: float) -> tuple[float, float]:
-        P = self.project(az, el)[self.shape.F.ravel()]
+        P = self.project(az, el)[_used(self.shape)]
         ext = P.max(axis=0) - P.min(axis=0)
         return float(max(ext[0], 1e-12)), float(max(ext[1], 1e-12))
 
     def image(self, az: float, el: float, scale: float, width: int, height: int) -> np.ndarray:
         P = self.project(az, el)
-        used = P[self.shape.F.ravel()]
+        used = P[_used(self.shape)]
         mid = 0.5 * (used.max(axis=0) + used.min(axis=0))
         S = np.empty_like(P)
         S[:, 0] = (P[:, 0] - mid[0]) * scale + width / 2.0
