@@ -14,7 +14,10 @@ coordinate frame, as the poses of a benchmark set do, are seen from the same sid
 The frame is a proper rotation, so a picture is never mirrored.
 
 ``views`` name the side the shape is seen from: ``"front"``, ``"back"``, ``"left"``,
-``"right"``, ``"top"``, ``"bottom"``, or ``(azimuth, elevation)`` in degrees.
+``"right"``, ``"top"``, ``"bottom"``, or ``(azimuth, elevation)`` in degrees.  They are
+relative to that frame, not to the anatomy: ``"front"`` looks along the source's
+thinnest principal direction with its longest one upright, which may show a person's
+back; the default draws both sides.
 """
 
 from __future__ import annotations
