@@ -85,6 +85,39 @@ def bowtie(V: np.ndarray, F: np.ndarray):
     return np.vstack([V, P]), np.vstack([F, [[a, n, n + 1]]])
 
 
+def flip_edges(V: np.ndarray, F: np.ndarray, fraction: float = 0.2, seed: int = 0) -> np.ndarray:
+    """Flip a random ``fraction`` of the interior edges (no two in one triangle)."""
+    rng = np.random.default_rng(seed)
+    F = F.copy()
+    he = {}
+    for f, tri in enumerate(F.tolist()):
+        for c in range(3):
+            a, b = tri[c], tri[(c + 1) % 3]
+            he.setdefault((min(a, b), max(a, b)), []).append((f, c))
+    edges = {e for e in he}
+    interior = [e for e, v in he.items() if len(v) == 2]
+    order = rng.permutation(len(interior))[: int(fraction * len(interior)) * 2]
+    used = np.zeros(len(F), dtype=bool)
+    done = 0
+    for i in order:
+        if done >= fraction * len(interior):
+            break
+        (f, cf), (g, cg) = he[interior[i]]
+        if used[f] or used[g]:
+            continue
+        a, b = F[f, cf], F[f, (cf + 1) % 3]
+        c = F[f, (cf + 2) % 3]  # apex of f
+        d = F[g, (cg + 2) % 3]  # apex of g
+        if c == d or (min(c, d), max(c, d)) in edges:
+            continue
+        F[f] = (a, d, c)  # f was (a, b, c); g was (b, a, d)
+        F[g] = (b, c, d)
+        edges.add((min(c, d), max(c, d)))
+        used[f] = used[g] = True
+        done += 1
+    return F
+
+
 VARIANTS = {
     "clean": lambda V, F: (V, F),
     "dup-seam": duplicated_seam,

@@ -18,6 +18,7 @@ from defect_meshes import (
     duplicate_faces,
     duplicated_random,
     duplicated_seam,
+    flip_edges,
     flipped_winding,
     floating_tetrahedron,
     nonmanifold_fin,
@@ -291,3 +292,54 @@ def test_quiet_shape_still_welds(clean):
     V, F = clean
     s = quiet_shape(*duplicated_seam(V, F))
     assert (s.representative != np.arange(s.n_vertices))[s.referenced].any()
+
+
+# -- needle triangles: the robust Laplacian ----------------------------------------------
+def test_robust_laplacian_needs_its_package(monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "robust_laplacian", None)  # import fails
+    s = Shape(*icosphere(2), name="needles", laplacian="robust")
+    with pytest.raises(InputError, match=r"^needles: laplacian='robust' needs the optional"):
+        s.laplacian()
+    with pytest.raises(InputError, match=r"`laplacian` must be one of 'cotangent', 'robust'"):
+        Shape(*icosphere(2), laplacian="cot")
+
+
+def test_robust_laplacian_on_a_delaunay_mesh_is_the_cotangent_one():
+    pytest.importorskip("robust_laplacian")
+    V, F = icosphere(3)
+    cot, rob = Shape(V, F), Shape(V, F, laplacian="robust")
+    L0, M0 = cot.laplacian()
+    L1, M1 = rob.laplacian()
+    assert abs(L1 - L0).max() < 1e-3 * abs(L0).max()
+    np.testing.assert_allclose(M1.diagonal().sum(), 1.0, rtol=1e-6)
+    np.testing.assert_allclose(rob.spectrum(10).evals, cot.spectrum(10).evals, rtol=1e-3, atol=1e-6)
+    assert rob._cache_key(10) != cot._cache_key(10)
+
+
+def test_robust_laplacian_stays_positive_on_needle_triangles(clean, figure_source):
+    pytest.importorskip("robust_laplacian")
+    V, F = clean
+    F2 = flip_edges(V, F, 0.2)  # a fifth of the edges flipped: needles, obtuse angles
+    cot, rob = Shape(V, F2), Shape(V, F2, laplacian="robust")
+    off = lambda L: (L - sp.diags(L.diagonal())).tocsr()  # noqa: E731
+    assert off(cot.laplacian()[0]).max() > 0  # negative cotangent weights
+    assert off(rob.laplacian()[0]).max() <= 1e-12  # never with the robust one
+    # the low spectrum hardly depends on the triangulation: both stay within about 1 %
+    # of the clean mesh's here (the robust one is not closer: measured 1.1 % and 1.05 %)
+    ref = figure_source.spectrum(20).evals[1:]
+    for s in (cot, rob):
+        assert np.abs(s.spectrum(20).evals[1:] / ref - 1).mean() < 0.03
+
+
+def test_robust_laplacian_with_defects(clean):
+    pytest.importorskip("robust_laplacian")
+    V, F = clean
+    n = len(V)
+    s = _shape(*floating_tetrahedron(*duplicated_seam(V, F)), "welded", laplacian="robust")
+    spec = s.spectrum(20)
+    assert spec.n_zero == 1 and np.all(np.isfinite(spec.evecs))
+    np.testing.assert_array_equal(spec.evecs[2 * n :], 0.0)
+    copies = np.flatnonzero(s.referenced & (s.representative != np.arange(s.n_vertices)))
+    np.testing.assert_array_equal(spec.evecs[copies], spec.evecs[s.representative[copies]])

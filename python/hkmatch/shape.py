@@ -29,6 +29,8 @@ _CACHE_VERSION = "1"
 #: below this many vertices the generalised eigenproblem is solved densely
 _DENSE_LIMIT = 300
 _SUFFIXES = {".off", ".ply", ".obj", ".stl"}
+#: the discrete Laplacians of ``Shape(laplacian=...)``
+_LAPLACIANS = ("cotangent", "robust")
 #: larger coordinates would overflow squared lengths and areas in float64
 _MAX_COORDINATE = 1e150
 
@@ -139,6 +141,12 @@ class Shape:
         Connected components whose area is below this fraction of the total
         are left out of the computation (default 0.01); the largest component
         is always kept.  0 keeps every component.
+    laplacian : {"cotangent", "robust"}
+        The discrete Laplacian: the cotangent Laplacian with a lumped mass
+        (default), or the intrinsic Delaunay "tufted" Laplacian of Sharp and
+        Crane (2020) from the optional ``robust-laplacian`` package (``pip
+        install robust-laplacian``), which stays a proper (positive-weight)
+        Laplacian on needle triangles and non-manifold meshes.
 
     Attributes
     ----------
@@ -194,6 +202,7 @@ class Shape:
         cache_dir: str | os.PathLike[str] | None = None,
         label: str | None = None,
         min_component_area: float = 0.01,
+        laplacian: str = "cotangent",
     ) -> None:
         label = label or name or "shape"
         self._label = label
@@ -211,6 +220,11 @@ class Shape:
                 f"`min_component_area` must be a fraction in [0, 1), got {min_component_area!r}"
             )
         self.min_component_area = float(min_component_area)
+        if laplacian not in _LAPLACIANS:
+            raise InputError(
+                f"`laplacian` must be one of {', '.join(map(repr, _LAPLACIANS))}, got {laplacian!r}"
+            )
+        self.laplacian_type = laplacian
         areas = face_areas(self.V, self.F)
         if not float(areas.sum()) > 0:
             raise InputError(f"{label}: the mesh has zero total area")
@@ -522,8 +536,11 @@ class Shape:
                     ShapeWarning,
                     stacklevel=2,
                 )
-            L, _ = cotangent_laplacian(Vn, self._faces)
-            self._derived["lap"] = (L, mass_matrix(Vn, self._faces))
+            if self.laplacian_type == "robust":
+                self._derived["lap"] = _robust_laplacian(Vn, self._faces, self._active, self._label)
+            else:
+                L, _ = cotangent_laplacian(Vn, self._faces)
+                self._derived["lap"] = (L, mass_matrix(Vn, self._faces))
         return self._derived["lap"]
 
     # -- spectrum -------------------------------------------------------------------
@@ -533,6 +550,8 @@ class Shape:
         h.update(self.V.tobytes())
         h.update(b";F;")
         h.update(self.F.tobytes())
+        if self.laplacian_type != "cotangent":
+            h.update(f";laplacian={self.laplacian_type};".encode())
         if self._modified:  # welded, deduplicated or left-out parts: another computation
             h.update(b";welded;")
             h.update(self._faces.tobytes())
@@ -723,6 +742,30 @@ def _eigensolve(
         f"{label}: the eigensolver failed for k={k} ({'; then '.join(errors)}); try a smaller "
         "`k`, or check the mesh for tiny components or degenerate triangles"
     )
+
+
+def _robust_laplacian(
+    V: np.ndarray, faces: np.ndarray, active: np.ndarray, label: str
+) -> tuple[sp.csr_matrix, sp.dia_matrix]:
+    """Intrinsic Delaunay (tufted) Laplacian and mass on the active vertices, embedded in n × n."""
+    try:
+        import robust_laplacian  # type: ignore[import-untyped,import-not-found,unused-ignore]
+    except ImportError:
+        raise InputError(
+            f"{label}: laplacian='robust' needs the optional robust-laplacian package "
+            "(pip install robust-laplacian)"
+        ) from None
+    n = len(V)
+    act = np.flatnonzero(active)
+    pos = np.full(n, -1, dtype=np.int64)
+    pos[act] = np.arange(len(act))
+    Lc, Mc = robust_laplacian.mesh_laplacian(
+        np.ascontiguousarray(V[act]), np.ascontiguousarray(pos[faces])
+    )
+    P = sp.csr_matrix((np.ones(len(act)), (act, np.arange(len(act)))), shape=(n, len(act)))
+    L = (P @ sp.csr_matrix(Lc) @ P.T).tocsr()
+    L.sum_duplicates()
+    return L, sp.diags(P @ np.asarray(Mc.diagonal(), dtype=np.float64))
 
 
 def _orient(F: np.ndarray, areas: np.ndarray) -> tuple[np.ndarray, int, int]:
