@@ -242,3 +242,19 @@ def test_python_m_hkmatch_and_version():
     )
     assert r.returncode == 2 and r.stderr.startswith("hkmatch: error:")
     assert len(r.stderr.splitlines()) == 1
+
+
+def test_readme_documents_every_json_field(meshes, tmp_path):
+    import json
+    from pathlib import Path
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    section = readme.split("### `hkmatch match --json REPORT`", 1)[1].split("\n## ", 1)[0]
+    documented = set()
+    for line in section.splitlines():
+        if line.startswith("| `"):
+            documented |= set(re.findall(r"`(\w+)`", line.split("|")[1]))
+    rep = tmp_path / "r.json"
+    argv = ["match", meshes["src"], meshes["tgt"], "-o", tmp_path / "m.txt", "--k", K]
+    assert run([*argv, "--quiet", "--json", rep]) == 0
+    assert set(json.loads(rep.read_text())) == documented
