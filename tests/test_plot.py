@@ -192,3 +192,24 @@ def test_plot_imports_matplotlib_lazily():
     )
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == "False"
+
+
+def test_up_axis(figure, tmp_path):
+    for up, e in [("x", [1, 0, 0]), ("-z", [0, 0, -1]), ("y", [0, 1, 0])]:
+        R = plot.camera_frame(figure, up)
+        np.testing.assert_allclose(R[1], e)
+        np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
+        assert np.linalg.det(R) > 0
+    a = read(
+        plot.correspondence(
+            figure, figure, np.arange(figure.n_vertices), tmp_path / "a.png", views="front", up="y"
+        )
+    )
+    b = read(
+        plot.correspondence(
+            figure, figure, np.arange(figure.n_vertices), tmp_path / "b.png", views="front", up="-y"
+        )
+    )
+    assert np.mean(np.abs(a - b)) > 0.01
+    with pytest.raises(hkmatch.InputError, match=r"`up` must be one of"):
+        plot.error(figure, np.zeros(figure.n_vertices), tmp_path / "c.png", up="w")

@@ -84,8 +84,10 @@ def read_map(path: str | os.PathLike[str], n_source: int, n_target: int) -> np.n
         ``n_source`` or an id is outside ``-1 .. n_target - 1`` (naming the file).
     """
     p = Path(path)
-    if not p.is_file():
-        raise InputError(f"{p}: no such file" if not p.exists() else f"{p}: is not a file")
+    if not p.exists():
+        raise InputError(f"{p}: no such file")
+    if p.is_dir():
+        raise InputError(f"{p}: is a directory, not a map file")
     if p.suffix.lower() == ".npy":
         try:
             arr = np.load(p, allow_pickle=False)
@@ -156,7 +158,13 @@ def _check_png(path: Path | None, args: argparse.Namespace, errors: bool = False
     from .plot import check_picture
 
     views = getattr(args, "views", ("front", "back"))
-    check_picture(path, views=views, size=getattr(args, "size", None), errors=errors)
+    check_picture(
+        path,
+        views=views,
+        size=getattr(args, "size", None),
+        errors=errors,
+        up=getattr(args, "up", None),
+    )
 
 
 def _draw(what: str, fn: Any, *args: Any, **kwargs: Any) -> bool:
@@ -224,6 +232,7 @@ def _cmd_match(args: argparse.Namespace) -> int:
                 args.png,
                 views=args.views,
                 size=args.size,
+                up=args.up,
             )
             and not args.quiet
         ):
@@ -239,7 +248,9 @@ def _cmd_show(args: argparse.Namespace) -> int:
     src = Shape.load(args.source)
     tgt = Shape.load(args.target)
     mapping = read_map(args.map, src.n_vertices, tgt.n_vertices)
-    plot.correspondence(src, tgt, mapping, args.output, views=args.views, size=args.size)
+    plot.correspondence(
+        src, tgt, mapping, args.output, views=args.views, size=args.size, up=args.up
+    )
     if not args.quiet:
         print(f"wrote {args.output}", file=sys.stderr)
     return 0
@@ -331,6 +342,12 @@ def _picture_options(p: argparse.ArgumentParser, flag: str, help: str) -> None:
         metavar="WxH",
         help="picture size in pixels (default 960 x 500 per view)",
     )
+    p.add_argument(
+        "--up",
+        choices=["x", "y", "z", "-x", "-y", "-z"],
+        default=None,
+        help="coordinate axis drawn upright (default: the longest principal axis)",
+    )
 
 
 class _Parser(argparse.ArgumentParser):
@@ -386,6 +403,12 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         metavar="WxH",
         help="image size in pixels (default 960 x 500 per view)",
+    )
+    p.add_argument(
+        "--up",
+        choices=["x", "y", "z", "-x", "-y", "-z"],
+        default=None,
+        help="coordinate axis drawn upright (default: the longest principal axis)",
     )
     p.add_argument("--quiet", action="store_true", help="no messages")
     p.set_defaults(func=_cmd_show)

@@ -192,16 +192,36 @@ def _used(shape: Shape) -> np.ndarray:
     return _geometry(shape)[1]
 
 
-def camera_frame(shape: Shape) -> np.ndarray:
+_AXES = {
+    f"{sign}{ax}": (j, 1.0 if sign == "" else -1.0)
+    for j, ax in enumerate("xyz")
+    for sign in ("", "-", "+")
+}
+
+
+def _up(up: Any) -> np.ndarray | None:
+    if up is None:
+        return None
+    if not isinstance(up, str) or up.lower() not in _AXES:
+        raise InputError(
+            f"`up` must be one of x, y, z, -x, -y, -z (or None: automatic), got {up!r}"
+        )
+    j, sign = _AXES[up.lower()]
+    e = np.zeros(3)
+    e[j] = sign
+    return e
+
+
+def camera_frame(shape: Shape, up: str | None = None) -> np.ndarray:
     """Rows: screen right, screen up, towards the viewer; a proper rotation.
 
-    Up is the longest principal axis, right the second; each is snapped to a coordinate
-    axis (positive direction) when within about 25 degrees of it.
+    Up is ``up`` (a coordinate axis, e.g. ``"z"``) or else the longest principal axis;
+    right is the longest principal direction across it.  Each is snapped to a
+    coordinate axis (positive direction) when within about 25 degrees of it.
     """
     w = _vertex_areas(shape)
     X = shape.V - _centre(shape)
     C = (X * w[:, None]).T @ X
-    _, vecs = np.linalg.eigh(C)
 
     def snap(a: np.ndarray) -> np.ndarray:
         j = int(np.argmax(np.abs(a)))
@@ -212,13 +232,18 @@ def camera_frame(shape: Shape) -> np.ndarray:
         s = np.sum(w * (X @ a) ** 3)  # skewness decides the sign otherwise
         return a if s >= 0 else -a
 
-    up = snap(vecs[:, 2])
-    right = vecs[:, 1] - (vecs[:, 1] @ up) * up
-    right = snap(right / np.linalg.norm(right))
-    right = right - (right @ up) * up
+    given = _up(up)
+    if given is None:
+        up_v = snap(np.linalg.eigh(C)[1][:, 2])
+    else:
+        up_v = given
+    P = np.eye(3) - np.outer(up_v, up_v)
+    right = np.linalg.eigh(P @ C @ P)[1][:, 2]
+    right = snap(right - (right @ up_v) * up_v)
+    right = right - (right @ up_v) * up_v
     right /= np.linalg.norm(right)
-    toward = np.cross(right, up)
-    return np.stack([right, up, toward])
+    toward = np.cross(right, up_v)
+    return np.stack([right, up_v, toward])
 
 
 def _fit_rotation(moving: Any, fixed: Any) -> np.ndarray:
@@ -554,7 +579,12 @@ def _layout(
 
 
 def check_picture(
-    path: Any, *, views: Any = ("front", "back"), size: Any = None, errors: bool = False
+    path: Any,
+    *,
+    views: Any = ("front", "back"),
+    size: Any = None,
+    errors: bool = False,
+    up: str | None = None,
 ) -> None:
     """Check the arguments of :func:`correspondence` before any expensive work.
 
@@ -565,6 +595,7 @@ def check_picture(
     """
     _out_path(path)
     _layout(size, len(_views(views)), errors, False)
+    _up(up)
 
 
 def correspondence(
@@ -577,6 +608,7 @@ def correspondence(
     size: tuple[int, int] | None = None,
     errors: Any = None,
     target_rotation: Any = None,
+    up: str | None = None,
     title: str | None = None,
 ) -> Path:
     """Draw a correspondence: the source coloured by position, the target through the map.
@@ -606,6 +638,9 @@ def correspondence(
         A proper rotation applied to the target before drawing, for a target stored in
         another frame than the source (e.g. fitted to a known ground truth).  Not fitted
         to ``map``: a rotation fitted to a mirrored map can make it look right.
+    up : {"x", "y", "z", "-x", "-y", "-z"}, optional
+        The source's coordinate axis drawn upright (default: its longest principal
+        axis), e.g. ``"z"`` for the TOSCA animals.
     title : str, optional
         A line of text at the top.
 
@@ -628,9 +663,10 @@ def correspondence(
     W, H, cell_w, cell_h, top = _layout(size, len(vw), errors is not None, bool(title))
     err = None if errors is None else _error_values(tgt, errors)
     R = None if target_rotation is None else _rotation(target_rotation)
+    _up(up)
     Figure, Canvas = _matplotlib()
 
-    frame = camera_frame(src)
+    frame = camera_frame(src, up)
     scol = position_colors(src, frame)
     used_s = np.zeros(src.n_vertices, dtype=bool)
     used_s[src.F.ravel()] = True
@@ -704,6 +740,7 @@ def error(
     views: Any = ("front", "back"),
     size: tuple[int, int] | None = None,
     vmax: float | None = None,
+    up: str | None = None,
     title: str | None = None,
 ) -> Path:
     """Draw per-vertex errors on the target as a colour map with a colour bar.
@@ -726,6 +763,8 @@ def error(
         Image size in pixels (default 480 per view + 110 for the colour bar, x 500).
     vmax : float, optional
         Top of the colour scale (default: the largest finite error).
+    up : {"x", "y", "z", "-x", "-y", "-z"}, optional
+        The coordinate axis drawn upright (default: the longest principal axis).
     title : str, optional
         A line of text at the top.
 
@@ -741,12 +780,13 @@ def error(
     W, H = _size(size, (480 * len(vw) + 110, 500 + top))
     err = _error_values(tgt, errors)
     vm = _vmax(err, vmax)
+    _up(up)
     Figure, Canvas = _matplotlib()
     cell_w = (W - 110) // len(vw)
     cell_h = H - top
     if cell_w < 32 or cell_h < _TITLE_PX + 32:
         raise InputError(f"`size` {W}x{H} is too small for {len(vw)} pictures and a colour bar")
-    scene = _Scene(tgt, _error_colors(err, vm), camera_frame(tgt))
+    scene = _Scene(tgt, _error_colors(err, vm), camera_frame(tgt, up))
     scale = min(
         min(cell_w * 0.92 / ex, (cell_h - _TITLE_PX) * 0.92 / ey)
         for _, (az, el) in vw
