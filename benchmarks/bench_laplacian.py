@@ -14,7 +14,7 @@ Sets, each matched with default options and ``Shape(laplacian=...)`` for both:
 Printed per set and Laplacian: mean error (Princeton protocol, 1024 samples,
 flips counted), flipped pairs, median seconds per pair (match only).
 
-    python benchmarks/bench_laplacian.py [--pairs 8] [--sets tosca_r,scape-degraded,...]
+    python benchmarks/bench_laplacian.py [--pairs 10] [--stride 1] [--sets tosca_r,...]
 """
 
 from __future__ import annotations
@@ -56,11 +56,13 @@ def decimate(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(Vd, dtype=np.float64), np.asarray(Fd, dtype=np.int64)
 
 
-def run_set(name: str, n_pairs: int) -> list[tuple[str, str, str, float, bool, float]]:
+def run_set(
+    name: str, n_pairs: int, stride: int = 1
+) -> list[tuple[str, str, str, float, bool, float]]:
     rows = []
     dataset = "tosca_r" if name == "tosca_r" else "scape"
     bench = load_benchmark(DATA / dataset)
-    for source, target in bench.pairs[:n_pairs]:
+    for source, target in bench.pairs[::stride][:n_pairs]:
         S0 = hkmatch.Shape.load(bench.mesh_path(source))
         T0 = hkmatch.Shape.load(bench.mesh_path(target))
         gt = bench.ground_truth(source, target, n_source=S0.n_vertices, n_target=T0.n_vertices)
@@ -95,6 +97,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--pairs", type=int, default=8)
     ap.add_argument("--sets", default="tosca_r,scape-degraded,scape-decimated")
+    ap.add_argument("--stride", type=int, default=1, help="take every STRIDE-th pair")
     args = ap.parse_args()
     print(f"# bench_laplacian: {args.pairs} pairs per set; {cpu_model()}")
     print(f"# python {platform.python_version()}; hkmatch {hkmatch.__version__}")
@@ -103,7 +106,7 @@ def main() -> None:
     )
     rows = []
     for name in args.sets.split(","):
-        rows += run_set(name, args.pairs)
+        rows += run_set(name, args.pairs, args.stride)
     print(f"{'set':<16} {'laplacian':<10} {'pairs':>5} {'mean':>6} {'flipped':>7} {'median s':>8}")
     for name in args.sets.split(","):
         for lap in ("cotangent", "robust"):

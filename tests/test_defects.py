@@ -343,3 +343,22 @@ def test_robust_laplacian_with_defects(clean):
     np.testing.assert_array_equal(spec.evecs[2 * n :], 0.0)
     copies = np.flatnonzero(s.referenced & (s.representative != np.arange(s.n_vertices)))
     np.testing.assert_array_equal(spec.evecs[copies], spec.evecs[s.representative[copies]])
+
+
+def test_all_degenerate_triangles_are_refused():
+    V = np.array([[0, 0, 0], [1, 0, 0], [2, 0, 1e-13], [3, 0, 0]], dtype=np.float64)
+    with pytest.raises(InputError, match=r"^slivers: every triangle is degenerate"):
+        Shape(V, [[0, 1, 2], [1, 2, 3]], name="slivers")
+
+
+def test_dropped_component_counts_include_welded_copies(clean):
+    V, F = clean
+    n = len(V)
+    V2, F2 = floating_tetrahedron(V, F)
+    # the tetrahedron's first corner written twice, one face using the copy
+    V3 = np.vstack([V2, V2[n]])
+    F3 = F2.copy()
+    assert F3[-4, 0] == n
+    F3[-4, 0] = len(V2)
+    s = _shape(V3, F3, "1 vertices coincide", "1 small connected components (5 vertices, 4 faces")
+    assert not s.referenced[n:].any()

@@ -235,6 +235,10 @@ class Shape:
         n, label = self.n_vertices, self._label
         degenerate = degenerate_faces(self.V, self.F)
         self._n_degenerate = int(np.count_nonzero(degenerate))
+        if self._n_degenerate == len(self.F):
+            raise InputError(
+                f"{label}: every triangle is degenerate (zero area against its edge lengths)"
+            )
         # vertices that only zero-area triangles use carry no mass: treat them as unused
         used = np.zeros(n, dtype=bool)
         used[self.F[~degenerate].ravel()] = True
@@ -300,7 +304,7 @@ class Shape:
                 stacklevel=3,
             )
         if len(dropped):
-            lost = np.isin(comp, dropped) & used
+            lost = np.isin(comp[rep], dropped) & used
             lost_faces = int(np.count_nonzero(~kept_face))
             share = 100.0 * float(comp_area[dropped].sum()) / total
             warnings.warn(
