@@ -7,6 +7,8 @@ the target is always a permuted copy of the clean figure, so the truth is exact.
 
 from __future__ import annotations
 
+import warnings
+
 import hkmatch
 import numpy as np
 import pytest
@@ -25,6 +27,8 @@ from defect_meshes import (
 )
 from hkmatch import InputError, Shape, ShapeWarning
 from hkmatch.shape import outward_normals
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 
 @pytest.fixture(scope="module")
@@ -362,3 +366,47 @@ def test_dropped_component_counts_include_welded_copies(clean):
     F3[-4, 0] = len(V2)
     s = _shape(V3, F3, "1 vertices coincide", "1 small connected components (5 vertices, 4 faces")
     assert not s.referenced[n:].any()
+
+
+@settings(max_examples=80, deadline=None, database=None)
+@given(
+    n=st.integers(3, 25),
+    m=st.integers(1, 40),
+    seed=st.integers(0, 2**32 - 1),
+    dup=st.floats(0, 0.5),
+)
+def test_random_soups_give_a_usable_shape_or_an_input_error(n, m, seed, dup):
+    # random vertices (some coincident, on a coarse grid) and random triangles
+    # (repeated ids, duplicates, any winding): never another exception, and a Shape
+    # whose derived arrays are consistent
+    rng = np.random.default_rng(seed)
+    V = rng.integers(0, 4, (n, 3)).astype(np.float64)
+    copies = rng.random(n) < dup
+    V[copies] = V[rng.integers(0, n, int(copies.sum()))]
+    F = rng.integers(0, n, (m, 3))
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", ShapeWarning)
+            s = Shape(V, F)
+            L, M = s.laplacian()
+            N = outward_normals(s)
+    except InputError:
+        return
+    assert s.area > 0 and s.referenced.any()
+    rep = s.representative
+    assert np.all(rep <= np.arange(n)) and np.all(rep[rep] == rep)
+    assert np.all(V[rep] == V)
+    assert np.all(np.isfinite(L.data)) and abs(L - L.T).max() < 1e-9
+    assert np.all(M.diagonal()[~s._active] == 0) and np.all(M.diagonal()[s._active] > 0)
+    assert np.all(np.isfinite(N))
+    Fo = s.oriented_faces()
+    assert sorted(map(tuple, np.sort(Fo, axis=1).tolist())) == sorted(
+        map(tuple, np.sort(s._faces, axis=1).tolist())
+    )
+    A = s.adjacency()
+    assert (A != A.T).nnz == 0 and not A.diagonal().any()
+    if int(s._active.sum()) > 3:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", ShapeWarning)
+            spec = s.spectrum(2)
+        assert np.all(np.isfinite(spec.evecs)) and np.all(spec.evecs[~s.referenced] == 0)
