@@ -139,6 +139,15 @@ def test_absurd_ply_counts_are_refused_before_parsing(tmp_path, fmt):
     assert "negative element count" in _err(path)
 
 
+@pytest.mark.parametrize("line", [b"property \n", b"property float\n", b"property list int\n"])
+def test_malformed_ply_property_lines(tmp_path, line):
+    # found by benchmarks/fuzz_readers.py --seed 1 (case 18640): an IndexError before
+    data = valid_file("ply-binary", 0).replace(b"property float z\n", line)
+    path = tmp_path / "bad.ply"
+    path.write_bytes(data)
+    assert f"malformed PLY header line {line.decode().strip()!r}" in _err(path)
+
+
 def test_truncated_and_corrupt_binary_stl(tmp_path):
     data = valid_file("stl-binary", 2)
     path = tmp_path / "t.stl"

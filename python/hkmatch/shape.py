@@ -940,7 +940,9 @@ def _precheck_ply(p: Path, head: bytes, size: int) -> _FileInfo:
                 raise InputError(f"{p}: negative element count in PLY header ({ln.strip()!r})")
             elements.append([parts[1], count, 0])
         elif parts[0] == "property" and elements:
-            if len(parts) >= 5 and parts[1] == "list":
+            if len(parts) < 3 or (parts[1] == "list" and len(parts) < 5):
+                raise InputError(f"{p}: malformed PLY header line {ln.strip()!r}")
+            if parts[1] == "list":
                 # the length field plus (at least) three entries for a face
                 n = 3 if elements[-1][0] == "face" else 0
                 row = _PLY_SIZES.get(parts[2], 1) + n * _PLY_SIZES.get(parts[3], 1)
