@@ -208,7 +208,7 @@ def _face_arity(data: bytes, rng: random.Random) -> bytes:
         elif how == 1:
             parts = parts[:2]
         else:
-            parts = parts + [parts[1]]
+            parts = parts + [parts[1] if len(parts) > 1 else b"1"]
         lines[i] = b" ".join(parts)
         return b"\n".join(lines)
     idx = [i for i, ln in enumerate(lines) if ln.strip().startswith(b"vertex")]
