@@ -5,7 +5,7 @@ from __future__ import annotations
 import hkmatch
 import numpy as np
 import pytest
-from conftest import K_FIGURE, permuted_copy, random_rotation
+from conftest import K_FIGURE, bumpy_sphere, permuted_copy, random_rotation
 from hkmatch import InputError, Match, Shape
 from scipy.spatial import cKDTree
 
@@ -25,7 +25,7 @@ def test_match_fields(figure_match, figure_source, figure_permuted):
     assert m.distance.shape == (n,) and m.distance.dtype == np.float64
     assert np.all(np.isfinite(m.distance)) and np.all(m.distance >= 0)
     assert m.landmarks.dtype == np.int64 and m.landmarks.ndim == 2 and m.landmarks.shape[1] == 2
-    assert 1 <= len(m.landmarks) <= 2
+    assert 1 <= len(m.landmarks) <= hkmatch.landmarks.SET_SIZE
     assert isinstance(m.energy, float) and np.isfinite(m.energy) and m.energy >= 0
     c = m.candidates
     assert c.dtype.names == ("p", "q", "energy")
@@ -137,12 +137,30 @@ def test_flip_is_resolved_on_a_mirror_symmetric_shape(mirror_shape):
     m = hkmatch.match(mirror_shape, target, k=30)
     assert np.mean(m.map == truth) >= 0.95
     assert m.orientation > 0.5
-    # both twins were refined and tested, with opposite orientations, near-equal energies
-    sols = m.solutions[np.isfinite(m.solutions["orientation"])]
-    assert len(sols) >= 2
-    assert sols["orientation"].min() < -0.5 and sols["orientation"].max() > 0.5
+    # the mirror twin's landmarks were in the pool, with the same energy; fitted with
+    # the orientation term, its map is forced to preserve orientation and so
+    # distorts the heat kernel: the choice is not ambiguous
+    scored = m.solutions[np.isfinite(m.solutions["orientation"])]
+    assert len(scored) >= 2
+    assert np.all(scored["orientation"] > 0)
     assert m.energy == pytest.approx(m0.energy, rel=1e-6)
-    assert m.runner_up_ratio == pytest.approx(1.0, abs=1e-6)
+    assert m.runner_up_ratio > 1.5
+
+
+def test_rotational_symmetry_is_reported_as_ambiguous():
+    """A shape with a half-turn symmetry has two orientation-preserving solutions."""
+    d = [[1, 0, 0.6], [-1, 0, 0.6], [0, 1, -0.6], [0, -1, -0.6], [0.5, 0.5, 0], [-0.5, -0.5, 0]]
+    V, F = bumpy_sphere(d, [0.5, 0.5, 0.3, 0.3, 0.4, 0.4], subdivisions=4, axes=(1.0, 0.8, 0.7))
+    src = hkmatch.Shape(V, F, name="half-turn")
+    V2, F2, truth = permuted_copy(V, F, seed=5)
+    m = hkmatch.match(src, hkmatch.Shape(V2, F2), k=30)
+    turned = V * np.array([-1.0, -1.0, 1.0])  # the half turn about z maps the shape to itself
+    _, rot = cKDTree(V).query(turned)
+    exact = np.mean(m.map == truth)
+    exact_rot = np.mean(m.map == truth[rot])
+    assert max(exact, exact_rot) >= 0.9
+    assert m.orientation > 0.5
+    assert 1.0 <= m.runner_up_ratio < 1.2
 
 
 def test_refinement_can_be_switched_off(figure_source, figure_permuted):

@@ -6,7 +6,7 @@ eigensolve; a multithreaded Rust core (``hkmatch._core``) runs the landmark
 search and the exact L∞ nearest-neighbour propagation.
 """
 
-from . import _core, datasets, evaluate, plot
+from . import _core, datasets, evaluate, fmap, landmarks, plot
 from ._core import __version__
 from ._core import linf_nearest as _linf_nearest
 from .evaluate import geodesic_error
@@ -27,10 +27,12 @@ __all__ = [
     "default_times",
     "evaluate",
     "features",
+    "fmap",
     "geodesic_error",
     "heat_kernel",
     "heat_kernel_map",
     "hks",
+    "landmarks",
     "linf_nearest",
     "match",
     "plot",

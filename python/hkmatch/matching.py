@@ -1,4 +1,4 @@
-"""One-point (and two-point) isometric matching with the heat kernel."""
+"""Isometric matching with the heat kernel: landmark search, flip choice, propagation."""
 
 from __future__ import annotations
 
@@ -9,32 +9,34 @@ from typing import Any
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .features import feature_time, features
+from . import fmap
+from .features import features
 from .heat import _check_ids, _check_times, default_times, heat_kernel
+from .landmarks import biharmonic_distances, landmark_sets
 from .refine import refine_map
 from .shape import InputError, Shape, Spectrum, as_shape, outward_normals
 
 __all__ = ["Match", "match", "symmetry"]
 
 CANDIDATE_DTYPE = np.dtype([("p", np.int64), ("q", np.int64), ("energy", np.float64)])
-SOLUTION_DTYPE = np.dtype(
-    [("landmarks", np.int64, (2, 2)), ("energy", np.float64), ("orientation", np.float64)]
-)
+
+
+def _solution_dtype(m: int) -> np.dtype:
+    """Row type of :attr:`Match.solutions` for landmark sets of ``m`` pairs."""
+    return np.dtype(
+        [("landmarks", np.int64, (m, 2)), ("energy", np.float64), ("orientation", np.float64)]
+    )
+
 
 #: how far apart (in units of sqrt(target area)) two solutions' images must lie
 #: on average to count as clearly different solutions for ``runner_up_ratio``
 DIFFERENT_SOLUTION = 0.1
-#: a solution counts as orientation preserving when its orientation score is at
-#: least this fraction of the best score among the scored solutions
-ORIENTATION_BAR = 0.5
-#: first-landmark candidates kept per source feature (a pair and its mirror twin)
-PER_SOURCE = 3
-#: solutions propagated at most to find the runner-up beyond those already mapped
-MAX_RUNNER_UP_CHECKS = 16
-#: this many distinct lowest-energy solutions are refined and compared
-MAX_POOL = 8
+#: landmark sets of lowest energy that are fitted, refined and compared
+N_POOL = 4
 #: vertices per shape of the coarse refinement of the compared solutions
 POOL_REFINE_VERTICES = 1000
+#: relative distortion / HKS error below which two solutions count as equally good
+QUALITY_RESOLUTION = 0.005
 
 
 @dataclass(frozen=True)
@@ -278,56 +280,82 @@ def _scaled_kernel(shape: Shape, spec: Spectrum, ids: np.ndarray, td: np.ndarray
     return heat_kernel(shape, ids, ids, td, spec) * td[:, None, None]
 
 
-def _choose(
-    pb: _Problem,
-    combos: np.ndarray,
-    e2: np.ndarray,
-    rank: np.ndarray,
-    orient: _Orientation,
-    scores: np.ndarray,
-    *,
-    hks: bool,
-    threads: int | None,
-) -> int:
-    """Pick a solution among the lowest-energy ones (mirror twins and part swaps).
+def _pointwise(pb: _Problem, C: np.ndarray) -> np.ndarray:
+    """Vertex map (file ids, -1 where unreferenced) of the functional map ``C``."""
+    from .refine import _nearest
 
-    The ``MAX_POOL`` distinct solutions of lowest energy are propagated and coarsely
-    refined (ZoomOut on ``POOL_REFINE_VERTICES`` samples), which makes their
-    orientation test decisive; among the orientation-preserving ones (score > 0)
-    the one whose refined map best preserves the heat kernel between probe
-    vertices wins (relative distortion, intrinsic and independent of the
-    landmarks).  Orientation scores of the pool go to ``scores``.
+    kf = C.shape[0]
+    full = np.full(pb.src.n_vertices, -1, dtype=np.int64)
+    full[pb.s_ids] = pb.t_ids[_nearest(pb.ss.evecs[pb.s_ids, :kf] @ C, pb.ts.evecs[pb.t_ids, :kf])]
+    return full
+
+
+class _Candidate:
+    """One landmark set of the pool: its fitted map, coarse refinement and scores."""
+
+    def __init__(self, index: int, initial: np.ndarray, refined: np.ndarray) -> None:
+        self.index = index
+        self.initial = initial
+        self.refined = refined
+        self.orientation = 0.0
+        self.distortion = 0.0
+        self.hks_error = 0.0
+
+
+def _evaluate_pool(
+    pb: _Problem,
+    sets: np.ndarray,
+    pool: list[int],
+    orient: _Orientation,
+    *,
+    orientation: int,
+) -> list[_Candidate]:
+    """Fit, coarsely refine and score every landmark set of ``pool``.
+
+    Each set's orientation-aware functional map (:func:`hkmatch.fmap.fit`) gives a
+    vertex map, refined by ZoomOut on ``POOL_REFINE_VERTICES`` samples; it is scored
+    by its orientation, by the relative distortion of ``t k_t(a, b)`` between 300
+    probe vertices at mid-range times (global structure) and by the relative error
+    of the HKS at the four smallest times over all vertices (fine detail: a face
+    for the back of a head, toes for heels).
     """
-    lowest = e2[rank[0]]
-    if not np.isfinite(lowest):
-        return int(rank[0])
-    pool: list[int] = []
-    seen: set[tuple] = set()
-    for r in rank.tolist():
-        if not np.isfinite(e2[r]) or len(pool) >= MAX_POOL:
-            break
-        key = tuple(sorted(map(tuple, combos[r].tolist())))
-        if key not in seen:
-            seen.add(key)
-            pool.append(r)
-    if len(pool) == 1:
-        return pool[0]
+    from .heat import hks as _hks
+
     probe, td, k_src = _distortion_probe(pb)
-    need = np.union1d(probe, orient.query)
-    scale = float(np.mean(np.abs(k_src)))
-    best, best_d = pool[0], np.inf
+    need = np.union1d(np.union1d(probe, orient.query), sets[pool].reshape(-1, 2)[:, 0])
+    scale = float(np.mean(np.abs(k_src))) or 1.0
+    t_small = pb.times[: min(4, len(pb.times))]
+    h_src = _hks(pb.src, t_small, pb.ss)[need] * t_small
+    h_tgt = _hks(pb.tgt, t_small, pb.ts) * t_small
+    h_scale = float(np.mean(np.abs(h_src))) or 1.0
+    t_desc = fmap.descriptor_times(pb.times)
+    out = []
     for r in pool:
-        img, _ = pb.propagate_all(combos[r], hks, threads)
-        full = np.full(pb.src.n_vertices, -1, dtype=np.int64)
-        full[pb.s_ids] = img
+        C = fmap.fit(pb.src, pb.tgt, pb.ss, pb.ts, sets[r], t_desc, orientation=orientation)
+        initial = _pointwise(pb, C)
         ref = refine_map(
-            pb.src, pb.tgt, full, k=pb.ss.k, max_vertices=POOL_REFINE_VERTICES, points=need
+            pb.src, pb.tgt, initial, k=pb.ss.k, max_vertices=POOL_REFINE_VERTICES, points=need
         )
-        scores[r] = orient.score(ref[orient.query])
-        d = float(np.mean(np.abs(k_src - _scaled_kernel(pb.tgt, pb.ts, ref[probe], td)))) / scale
-        if scores[r] > 0 and d < best_d:
-            best, best_d = r, d
-    return best
+        c = _Candidate(r, initial, ref)
+        c.orientation = orient.score(ref[orient.query])
+        kt = _scaled_kernel(pb.tgt, pb.ts, ref[probe], td)
+        c.distortion = float(np.mean(np.abs(k_src - kt))) / scale
+        c.hks_error = float(np.mean(np.abs(h_src - h_tgt[ref[need]]))) / h_scale
+        out.append(c)
+    return out
+
+
+def _quality(cands: list[_Candidate]) -> np.ndarray:
+    """Score of each candidate, lower is better.
+
+    Distortion and HKS error (both relative errors), each divided by the pool's
+    best and summed: 2 for a candidate that is best at both.  Values below
+    ``QUALITY_RESOLUTION`` count as equal to it, so that two (nearly) exact
+    solutions, e.g. of a symmetric shape, score alike.
+    """
+    d = np.maximum([c.distortion for c in cands], QUALITY_RESOLUTION)
+    h = np.maximum([c.hks_error for c in cands], QUALITY_RESOLUTION)
+    return d / d.min() + h / h.min()
 
 
 def _residuals(
@@ -346,16 +374,6 @@ def _residuals(
     return np.max(np.abs(phi - psi[pb.t_pos[image]]), axis=1)
 
 
-def _farthest_feature(spec: Spectrum, feats: np.ndarray, p: int, t: float) -> int:
-    """The feature with the least heat from ``p`` at time ``t`` (intrinsically farthest)."""
-    others = feats[feats != p]
-    if len(others) == 0:
-        return -1
-    w = np.exp(-t * spec.evals)
-    heat = spec.evecs[others] @ (w * spec.evecs[p])
-    return int(others[int(np.argmin(heat))])
-
-
 # ---------------------------------------------------------------------------------
 def match(
     source: Any,
@@ -369,8 +387,7 @@ def match(
     threads: int | None = None,
     seed: int = 0,
     n_sample: int = 1000,
-    n_rescore: int = 12,
-    n_second: int = 4,
+    n_pool: int = N_POOL,
     max_features: int = 30,
     resolve_flips: bool = True,
     exclude_identity: bool = False,
@@ -389,41 +406,43 @@ def match(
     3. Features: HKS maxima over the 2-ring at a large time, on each shape
        (at most ``max_features``, strongest first).
     4. Landmark search: ``E(p, q) = Σ_x min_y ‖Φ_p(x) − Ψ_q(y)‖∞²`` for every
-       feature pair, on a seeded random sample of ``n_sample`` source vertices;
-       the best pairs are re-scored on every source vertex: up to 3 target
-       features for each source feature in order of its best energy (so a pair
-       and its mirror twin stay together), ``n_rescore`` pairs in all.
-    5. Second landmark: for each re-scored pair (p1, q1), ``p2`` is the source
-       feature farthest from ``p1`` (least heat at the feature time) and ``q2``
-       each of the ``n_second`` target features with the lowest ``E(p2, q2)``;
-       every combination is scored with the two-landmark energy on the sample.
-    6. Flips and part swaps: the heat kernel is intrinsic and cannot tell a
-       map from its mirror image, and E ranks part swaps (an arm for the other
-       arm) close to the truth.  So the 8 distinct combinations of lowest
-       energy are each propagated (with the HKS block when ``hks``), coarsely
-       refined (ZoomOut on 1000 samples) and tested for orientation: on 100
-       farthest-point cells of the source (16 vertices each, their images
-       averaged), the sign of ``n · (a − x) × (b − x)`` for triples of
-       neighbouring cells is compared between source and target (outward
-       normals), giving a score in [-1, 1].  Among the orientation-preserving
-       ones (score > 0), the one whose refined map best preserves the heat
-       kernel ``t k_t(a, b)`` between 300 probe vertices at mid-range times
-       (intrinsic, and independent of the landmarks) wins; when none
-       preserves orientation, or without ``resolve_flips``, the lowest energy
+       feature pair, on a seeded random sample of ``n_sample`` source vertices
+       (the ``candidates`` table).
+    5. Landmark sets (:mod:`hkmatch.landmarks`): 4 source features spread over
+       the shape (farthest-point order in biharmonic distance from the feature
+       with the lowest single energy), for each the 4 lowest-energy target
+       features that are not close to one another, every injective combination
+       ranked by how well it preserves the biharmonic distances between the
+       landmarks; the best 64 are scored with the heat-kernel-map energy ``E``
+       of all their landmarks on the sample (the ``solutions`` table).
+    6. Flips and part swaps: the ``n_pool`` distinct sets of lowest ``E`` each
+       give an orientation-aware functional map (:func:`hkmatch.fmap.fit`: the
+       heat kernels of the landmarks as descriptors, commutativity with the
+       Laplacians and with the orientation operators ``g ↦ ⟨n × ∇f, ∇g⟩``),
+       converted to a vertex map, coarsely refined (ZoomOut on 1000 samples)
+       and scored: the orientation test (100 farthest-point cells of the
+       source, 16 vertices each, their images averaged; the sign of
+       ``n · (a − x) × (b − x)`` for triples of neighbouring cells compared
+       between source and target, in [-1, 1]), the relative distortion of
+       ``t k_t(a, b)`` between 300 probe vertices at mid-range times, and the
+       relative error of the HKS at the 4 smallest times.  Among the
+       orientation-preserving ones (score > 0) the lowest sum of distortion
+       and HKS error (each relative to the pool's best) wins.  Without
+       ``resolve_flips`` there is no orientation term and the lowest ``E``
        wins.
-    7. Propagation: every source vertex takes its nearest target vertex under
-       L∞ in the two-landmark heat-kernel-map space, with the HKS block
-       ``t_j k_{t_j}(x, x)`` appended when ``hks``.
-
+    7. Propagation: the winner's vertex map (``distance`` is its L∞ residual in
+       the heat-kernel-map space of its landmarks, with the HKS block when
+       ``hks``).
     8. Refinement (``refine``, beyond the paper): ZoomOut spectral upsampling
        (:func:`hkmatch.refine.refine_map`) from ``k // 5`` to ``k``
        eigenpairs, iterated on ``refine_vertices`` farthest-point samples of
-       each shape and extended to all vertices at the end; it removes the
-       vertex-level noise of the heat-kernel map but keeps its left/right
-       choice.  ``distance`` and ``orientation`` then describe the refined map.
+       each shape and extended to all vertices at the end.  ``distance`` and
+       ``orientation`` then describe the refined map.
 
     With ``landmarks=[(p, q), ...]`` steps 3-6 are skipped and the map is
-    propagated from the given pairs.
+    propagated from the given pairs: every source vertex takes its nearest
+    target vertex under L∞ in their heat-kernel-map space (the paper's
+    propagation), then step 8.
 
     Parameters
     ----------
@@ -443,7 +462,7 @@ def match(
         Threads of the Rust core (default: all cores). Results do not depend on it.
     seed : int
         Seed of the search sample.
-    n_sample, n_rescore, n_second, max_features : int
+    n_sample, n_pool, max_features : int
         Search sizes, see above.
     resolve_flips : bool
         Prefer orientation-preserving solutions (step 6).
@@ -470,8 +489,7 @@ def match(
     k = _int_option(k, "k", 2)
     n_times = _int_option(n_times, "n_times", 1)
     n_sample = _int_option(n_sample, "n_sample", 1)
-    n_rescore = _int_option(n_rescore, "n_rescore", 1)
-    n_second = _int_option(n_second, "n_second", 1)
+    n_pool = _int_option(n_pool, "n_pool", 1)
     max_features = _int_option(max_features, "max_features", 1)
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
         raise InputError(f"`seed` must be an integer, got {seed!r}")
@@ -506,8 +524,7 @@ def match(
         hks=bool(hks),
         seed=int(seed),
         n_sample=n_sample,
-        n_rescore=n_rescore,
-        n_second=n_second,
+        n_pool=n_pool,
         max_features=max_features,
         resolve_flips=bool(resolve_flips),
         refine=bool(refine),
@@ -515,24 +532,23 @@ def match(
         landmarks_given=not auto,
     )
     cands = np.zeros(0, dtype=CANDIDATE_DTYPE)
-    sols = np.zeros(0, dtype=SOLUTION_DTYPE)
+    sols = np.zeros(0, dtype=_solution_dtype(2))
     ratio = float("nan")
+    initial = None
     with prog.stage("orientation setup"):
         orient = _Orientation(src, tgt)
     if auto:
-        chosen, energy, cands, sols, ratio = _search(
+        chosen, energy, cands, sols, ratio, initial = _search(
             pb,
             prog,
             threads=threads,
             seed=int(seed),
             n_sample=n_sample,
-            n_rescore=n_rescore,
-            n_second=n_second,
+            n_pool=n_pool,
             max_features=max_features,
             resolve_flips=resolve_flips,
             exclude_identity=exclude_identity,
             orient=orient,
-            hks=bool(hks),
         )
     else:
         assert lm_user is not None
@@ -540,11 +556,15 @@ def match(
         with prog.stage("energy"):
             energy = float(pb.energies(chosen[None], None, threads)[0])
     with prog.stage("propagation"):
-        img, dist = pb.propagate_all(chosen, bool(hks), threads)
-        full_map = np.full(src.n_vertices, -1, dtype=np.int64)
         full_dist = np.full(src.n_vertices, np.inf)
-        full_map[pb.s_ids] = img
-        full_dist[pb.s_ids] = dist
+        if initial is None:
+            img, dist = pb.propagate_all(chosen, bool(hks), threads)
+            full_map = np.full(src.n_vertices, -1, dtype=np.int64)
+            full_map[pb.s_ids] = img
+            full_dist[pb.s_ids] = dist
+        else:
+            full_map = initial
+            full_dist[pb.s_ids] = _residuals(pb, chosen, bool(hks), initial[pb.s_ids], threads)
     if refine:
         with prog.stage("refinement"):
             full_map = refine_map(src, tgt, full_map, k=k, max_vertices=refine_vertices)
@@ -575,14 +595,12 @@ def _search(
     threads: int | None,
     seed: int,
     n_sample: int,
-    n_rescore: int,
-    n_second: int,
+    n_pool: int,
     max_features: int,
     resolve_flips: bool,
     exclude_identity: bool,
     orient: _Orientation,
-    hks: bool,
-) -> tuple[np.ndarray, float, np.ndarray, np.ndarray, float]:
+) -> tuple[np.ndarray, float, np.ndarray, np.ndarray, float, np.ndarray]:
     src, tgt = pb.src, pb.tgt
     with prog.stage("features"):
         P = features(src, k=pb.ss, max_features=max_features)
@@ -597,88 +615,87 @@ def _search(
     with prog.stage("landmark search"):
         pp, qq = np.meshgrid(P, Q, indexing="ij")
         pairs = np.stack([pp.ravel(), qq.ravel()], axis=1)
-        if exclude_identity:
-            pairs = pairs[pairs[:, 0] != pairs[:, 1]]
-        if len(pairs) == 0:
-            raise InputError("no candidate landmark pairs other than the identity")
         e1 = pb.energies(pairs[:, None, :], sample, threads)
-        order = np.lexsort((pairs[:, 1], pairs[:, 0], e1))
-        pairs, e1 = pairs[order], e1[order]
-        cands = np.zeros(len(pairs), dtype=CANDIDATE_DTYPE)
-        cands["p"], cands["q"], cands["energy"] = pairs[:, 0], pairs[:, 1], e1
-        # the best few target features of each promising source feature, so that a
-        # pair's mirror twin (nearly the same energy) is re-scored beside it
-        picked: list[int] = []
-        for p in dict.fromkeys(pairs[:, 0].tolist()):
-            picked.extend(np.flatnonzero(pairs[:, 0] == p)[:PER_SOURCE].tolist())
-            if len(picked) >= n_rescore:
-                break
-        top = pairs[np.sort(np.asarray(picked[:n_rescore], dtype=np.int64))]
-        if len(sample) < len(pb.s_ids):
-            full = pb.energies(top[:, None, :], None, threads)
-            top = top[np.lexsort((top[:, 1], top[:, 0], full))]
-    with prog.stage("second landmark"):
-        t_feat = feature_time(pb.ss)
-        e1_of = {(int(a), int(b)): float(e) for a, b, e in zip(pairs[:, 0], pairs[:, 1], e1)}
-        combos = []
-        for p1, q1 in top.tolist():
-            p2 = _farthest_feature(pb.ss, P, p1, t_feat)
-            if p2 < 0:
-                combos.append([[p1, q1], [p1, q1]])
-                continue
-            q2s = sorted(
-                (q for q in Q.tolist() if q != q1), key=lambda q: (e1_of.get((p2, q), np.inf), q)
-            )
-            for q2 in q2s[:n_second]:
-                combos.append([[p1, q1], [p2, q2]])
-        combos_a = np.asarray(combos, dtype=np.int64)
-        e2 = pb.energies(combos_a, sample, threads)
-    with prog.stage("orientation"):
-        images: dict[int, np.ndarray] = {}
-        scores = np.full(len(combos_a), np.nan)
-
-        def image(r: int) -> np.ndarray:
-            if r not in images:
-                images[r] = pb.propagate(combos_a[r], hks, orient.query, threads)[0]
-            return images[r]
-
         if exclude_identity:
-            same = np.array([np.mean(image(r) == orient.query) for r in range(len(combos_a))])
-            if np.any(same < 0.5):
-                e2 = np.where(same < 0.5, e2, np.inf)
-        rank = np.lexsort((np.arange(len(e2)), e2))
-        best = int(rank[0])
+            e1 = np.where(pairs[:, 0] == pairs[:, 1], np.inf, e1)
+            if not np.any(np.isfinite(e1)):
+                raise InputError("no candidate landmark pairs other than the identity")
+        order = np.lexsort((pairs[:, 1], pairs[:, 0], e1))
+        keep = order[np.isfinite(e1[order])]
+        cands = np.zeros(len(keep), dtype=CANDIDATE_DTYPE)
+        cands["p"], cands["q"], cands["energy"] = pairs[keep, 0], pairs[keep, 1], e1[keep]
+    with prog.stage("landmark sets"):
+        sets, _ = landmark_sets(
+            e1.reshape(len(P), len(Q)),
+            P,
+            Q,
+            biharmonic_distances(pb.ss, P),
+            biharmonic_distances(pb.ts, Q),
+            exclude_identity=exclude_identity,
+        )
+        if len(sets) == 0:
+            raise InputError("no candidate landmark sets other than the identity")
+        e_sets = pb.energies(sets, sample, threads)
+        rank = np.lexsort((np.arange(len(e_sets)), e_sets))
+    with prog.stage("orientation"):
+        pool: list[int] = []
+        seen: set[tuple] = set()
+        for r in rank.tolist():
+            key = tuple(sorted(map(tuple, sets[r].tolist())))
+            if key not in seen:
+                seen.add(key)
+                pool.append(r)
+            if len(pool) >= n_pool:
+                break
+        # symmetry(): the self-map wanted is the mirror, orientation reversing
+        sign = (-1 if exclude_identity else 1) if resolve_flips else 0
+        evaluated = _evaluate_pool(pb, sets, pool, orient, orientation=sign)
+        if exclude_identity:
+            same = [float(np.mean(c.refined[orient.query] == orient.query)) for c in evaluated]
+            evaluated = [c for c, f in zip(evaluated, same) if f < 0.5] or evaluated
         if resolve_flips:
-            best = _choose(pb, combos_a, e2, rank, orient, scores, hks=hks, threads=threads)
-        if np.isnan(scores[best]):
-            scores[best] = orient.score(image(best))
-        # runner-up: the lowest-energy solution whose map is clearly different
+            # keep the candidates whose orientation agrees with the fit's sign
+            agree = [c for c in evaluated if sign * c.orientation > 0] or evaluated
+            q = _quality(agree)
+            e_agree = np.array([e_sets[c.index] for c in agree])
+            order_q = np.lexsort((np.arange(len(agree)), e_agree, q))
+            ranked = [agree[i] for i in order_q]
+            qual = q[order_q]
+        else:
+            ranked = sorted(evaluated, key=lambda c: (e_sets[c.index], c.index))
+            qual = np.array([e_sets[c.index] for c in ranked])
+        best = ranked[0]
+        # runner-up: the best-scored candidate whose map is clearly different
         Vt = pb.tgt.V_normalized
         ratio = float("nan")
-        looked = 0
-        for r in rank.tolist():
-            if r == best or not np.isfinite(e2[r]):
-                continue
-            if r not in images and looked >= MAX_RUNNER_UP_CHECKS:
-                break
-            looked += 1
-            sep = float(np.linalg.norm(Vt[image(r)] - Vt[image(best)], axis=1).mean())
+        for c, qv in zip(ranked[1:], qual[1:]):
+            sep = float(
+                np.linalg.norm(
+                    Vt[c.refined[orient.query]] - Vt[best.refined[orient.query]], axis=1
+                ).mean()
+            )
             if sep > DIFFERENT_SOLUTION:
-                ratio = float(e2[r] / e2[best]) if e2[best] > 0 else float("nan")
+                ratio = float(qv / qual[0]) if qual[0] > 0 else float("nan")
                 break
-        sols = np.zeros(len(rank), dtype=SOLUTION_DTYPE)
-        sols["landmarks"] = combos_a[rank]
-        sols["energy"] = e2[rank]
+        scores = np.full(len(sets), np.nan)
+        for c in evaluated:
+            scores[c.index] = c.orientation
+        sols = np.zeros(len(rank), dtype=_solution_dtype(sets.shape[1]))
+        sols["landmarks"] = sets[rank]
+        sols["energy"] = e_sets[rank]
         sols["orientation"] = scores[rank]
-    return combos_a[best], float(e2[best]), cands, sols, ratio
+    initial = best.initial
+    return sets[best.index], float(e_sets[best.index]), cands, sols, ratio, initial
 
 
 def symmetry(shape: Any, **options: Any) -> Match:
     """Intrinsic self-symmetry: the shape matched to itself, excluding the identity.
 
-    Candidate pairs (p, p) are excluded and solutions that map most samples to
-    themselves are rejected, so for a left-right symmetric shape the result is
-    the mirror map.  Orientation is not enforced (a mirror symmetry reverses it).
+    Candidate pairs (p, p) and landmark sets made only of them are excluded, and
+    solutions that map most samples to themselves are rejected.  The functional
+    maps are fitted with the orientation term reversed and orientation-reversing
+    solutions are preferred, so for a left-right symmetric shape the result is
+    the mirror map (``resolve_flips=False``: no orientation term, lowest energy).
 
     Parameters
     ----------
@@ -691,7 +708,6 @@ def symmetry(shape: Any, **options: Any) -> Match:
     Match
     """
     sh = as_shape(shape, "shape")
-    options.setdefault("resolve_flips", False)
     if options.get("landmarks") is not None:
         raise InputError("`landmarks` cannot be given to symmetry(); use match(shape, shape, ...)")
     return match(sh, sh, exclude_identity=True, **options)

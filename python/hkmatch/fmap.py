@@ -1,0 +1,200 @@
+"""Orientation-aware functional map from landmark heat kernels.
+
+Given landmark pairs ``(p_i, q_i)``, the heat kernels ``t k_t(p_i, ·)`` on the
+source and ``t k_t(q_i, ·)`` on the target are corresponding functions (the
+columns of the heat kernel map).  The functional map ``C`` (``k × k``, target
+coefficients → source coefficients, ``Φs C ≈ Φt[T]`` for the vertex map ``T``)
+is the least-squares solution of three conditions:
+
+- descriptor preservation: ``C Ât ≈ Âs`` with ``Â = Φᵀ M D`` the coefficients of
+  the heat kernels (each normalised to unit M-norm on the source, the same
+  factor on the target);
+- commutativity with the Laplacians: ``C Λt ≈ Λs C`` (weight ``W_LAPLACIAN``, on
+  eigenvalues divided by the largest);
+- orientation (Ren, Poulenard, Wonka and Ovsjanikov, "Continuous and
+  Orientation-preserving Correspondences via Functional Maps", 2018): for each
+  descriptor ``f`` the operator ``g ↦ ⟨n × ∇f, ∇g⟩`` must commute with the map,
+  ``C Ot_f ≈ s · Os_f C`` with ``s = +1`` for an orientation-preserving map and
+  ``-1`` for a mirror (weight ``W_ORIENTATION``).
+
+Heat kernels from a few landmarks cannot tell the front of a body from its back
+(at their scale both are alike), so without the orientation term a correct set of
+landmarks can still give a map that is mirrored front-to-back; with it, every
+candidate map preserves the orientation and the candidates differ by how well
+they do so while preserving the heat kernel.
+
+All terms are quadratic in ``C``; the normal equations (``k² × k²``) are solved
+densely, which is cheap for the ``k`` of this coarse fit (``FIT_K``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .heat import heat_kernel
+from .shape import Shape, Spectrum, outward_normals
+
+__all__ = ["fit", "landmark_descriptors", "orientation_operators"]
+
+#: eigenpairs of the coarse orientation-aware fit (ZoomOut refines from there)
+FIT_K = 30
+#: weight of the Laplacian commutativity term
+W_LAPLACIAN = 0.1
+#: weight of the orientation term (relative to the descriptor term, with the
+#: operators normalised by their mean Frobenius norm)
+W_ORIENTATION = 0.01
+#: faces per block in the operator assembly (bounds the memory at large n)
+_FACE_BLOCK = 1 << 16
+
+
+def _face_frame(shape: Shape) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Outward-wound non-degenerate faces, their unit normals and areas (cached)."""
+    if "fmap_faces" not in shape._derived:
+        V = shape.V_normalized
+        F = shape.oriented_faces()
+        fn = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+        out = outward_normals(shape)
+        s = np.sign(np.einsum("ij,ij->i", fn, out[F[:, 0]] + out[F[:, 1]] + out[F[:, 2]]))
+        s[s == 0] = 1.0
+        F = np.where(s[:, None] > 0, F, F[:, ::-1])
+        fn = fn * s[:, None]
+        dbl = np.linalg.norm(fn, axis=1)
+        ok = dbl > 0
+        shape._derived["fmap_faces"] = (
+            np.ascontiguousarray(F[ok]),
+            fn[ok] / dbl[ok, None],
+            0.5 * dbl[ok],
+        )
+    return shape._derived["fmap_faces"]  # type: ignore[no-any-return]
+
+
+def _gradients(
+    V: np.ndarray, F: np.ndarray, n: np.ndarray, area: np.ndarray, X: np.ndarray
+) -> np.ndarray:
+    """Per-face gradients of the vertex functions ``X (nv, d)``: ``(m, d, 3)``."""
+    out = np.zeros((len(F), X.shape[1], 3))
+    for c in range(3):
+        e = V[F[:, (c + 2) % 3]] - V[F[:, (c + 1) % 3]]  # edge opposite corner c
+        g = np.cross(n, e) / (2.0 * area[:, None])  # gradient of the hat function
+        out += X[F[:, c], :, None] * g[:, None, :]
+    return out
+
+
+def orientation_operators(
+    shape: Shape, spectrum: Spectrum, descriptors: np.ndarray, k: int
+) -> np.ndarray:
+    """Reduced operators ``Φᵀ M (g ↦ ⟨n × ∇f, ∇g⟩) Φ`` of each descriptor ``f``.
+
+    Parameters
+    ----------
+    shape : Shape
+    spectrum : Spectrum
+        The shape's spectrum (its first ``k`` eigenvectors are the basis).
+    descriptors : (n, d) float64
+        Vertex functions ``f``.
+    k : int
+        Basis size.
+
+    Returns
+    -------
+    (d, k, k) float64
+    """
+    F, n, area = _face_frame(shape)
+    V = shape.V_normalized
+    Phi = spectrum.evecs[:, :k]
+    ops = np.zeros((descriptors.shape[1], k, k))
+    for a in range(0, len(F), _FACE_BLOCK):
+        sl = slice(a, a + _FACE_BLOCK)
+        Fb, nb, ab = F[sl], n[sl], area[sl]
+        Jf = np.cross(nb[:, None, :], _gradients(V, Fb, nb, ab, descriptors))
+        Gp = _gradients(V, Fb, nb, ab, Phi)
+        S = (Phi[Fb[:, 0]] + Phi[Fb[:, 1]] + Phi[Fb[:, 2]]) * (ab[:, None] / 3.0)
+        inner = np.einsum("fdc,fbc->fdb", Jf, Gp)
+        ops += np.einsum("fa,fdb->dab", S, inner)
+    return ops
+
+
+def landmark_descriptors(
+    shape: Shape, spectrum: Spectrum, ids: np.ndarray, times: np.ndarray
+) -> np.ndarray:
+    """Heat kernel map columns ``t k_t(p, x)`` of every landmark and time, ``(n, L·T')``."""
+    hk = heat_kernel(shape, ids, np.arange(shape.n_vertices), times, spectrum)  # (T', L, n)
+    return (hk * times[:, None, None]).reshape(-1, shape.n_vertices).T
+
+
+def descriptor_times(times: np.ndarray) -> np.ndarray:
+    """Four of the heat-kernel-map times, spread over the inner part of the range."""
+    T = len(times)
+    if T <= 4:
+        return np.asarray(times, dtype=np.float64)
+    idx = np.unique(np.linspace(T / 5.0, T - 1 - T / 5.0, 4).round().astype(int))
+    return np.asarray(times, dtype=np.float64)[idx]
+
+
+def fit(
+    source: Shape,
+    target: Shape,
+    ss: Spectrum,
+    ts: Spectrum,
+    landmarks: np.ndarray,
+    times: np.ndarray,
+    *,
+    k: int = FIT_K,
+    orientation: int = 1,
+) -> np.ndarray:
+    """Functional map ``C`` (``k × k``) from landmark heat kernels, see the module docs.
+
+    Parameters
+    ----------
+    source, target : Shape
+    ss, ts : Spectrum
+        Their spectra (at least ``k`` eigenpairs).
+    landmarks : (L, 2) int64
+        Landmark pairs (source, target vertex ids).
+    times : (T',) float64
+        Times of the heat kernel descriptors.
+    k : int
+        Size of the functional map.
+    orientation : int
+        +1: orientation preserving, -1: reversing (a mirror), 0: no orientation term.
+
+    Returns
+    -------
+    (k, k) float64
+        ``C`` with ``Φs[:, :k] C ≈ Φt[T, :k]``.
+    """
+    k = int(min(k, ss.k, ts.k))
+    lm = np.asarray(landmarks, dtype=np.int64).reshape(-1, 2)
+    Ds = landmark_descriptors(source, ss, lm[:, 0], times)
+    Dt = landmark_descriptors(target, ts, lm[:, 1], times)
+    ms = source.laplacian()[1].diagonal()
+    mt = target.laplacian()[1].diagonal()
+    norm = np.sqrt(np.einsum("i,ij,ij->j", ms, Ds, Ds))
+    norm[norm == 0] = 1.0
+    Ds, Dt = Ds / norm, Dt / norm
+    As = ss.evecs[:, :k].T @ (ms[:, None] * Ds)  # (k, d)
+    At = ts.evecs[:, :k].T @ (mt[:, None] * Dt)
+    eye = np.eye(k)
+    # column-major vec: vec(C X) = (Xᵀ ⊗ I) vec(C), vec(Y C) = (I ⊗ Y) vec(C)
+    H = np.kron(At @ At.T, eye)
+    g = (As @ At.T).reshape(-1, order="F")
+    ls, lt = ss.evals[:k], ts.evals[:k]
+    top = max(float(ls.max()), float(lt.max()), 1e-300)
+    lap = ((lt[None, :] - ls[:, None]) / top) ** 2  # (C Λt − Λs C)_ab = C_ab (lt_b − ls_a)
+    H += W_LAPLACIAN * As.shape[1] * np.diag(lap.reshape(-1, order="F"))
+    if orientation:
+        Os = orientation_operators(source, ss, Ds, k)
+        Ot = orientation_operators(target, ts, Dt, k)
+        scale = float(np.mean([np.linalg.norm(o) for o in Os])) or 1.0
+        # ‖C Ot − s Os C‖²: (Ot Otᵀ ⊗ I) + (I ⊗ OsᵀOs) − s (Ot ⊗ Os + (Ot ⊗ Os)ᵀ)
+        TT = np.einsum("dab,dcb->ac", Ot, Ot)
+        SS = np.einsum("dba,dbc->ac", Os, Os)
+        X = np.zeros((k * k, k * k))
+        for o_t, o_s in zip(Ot, Os):
+            X += np.kron(o_t, o_s)
+        H += (W_ORIENTATION / scale**2) * (
+            np.kron(TT, eye) + np.kron(eye, SS) - float(np.sign(orientation)) * (X + X.T)
+        )
+    H += 1e-12 * np.trace(H) / len(H) * np.eye(len(H))
+    c = np.linalg.solve(H, g)
+    return c.reshape(k, k, order="F")

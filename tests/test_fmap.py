@@ -1,0 +1,136 @@
+"""Landmark sets and the orientation-aware functional map, against independent oracles."""
+
+from __future__ import annotations
+
+import hkmatch
+import numpy as np
+import pytest
+from conftest import K_FIGURE, icosphere
+from hkmatch import fmap, landmarks
+from hkmatch.matching import _pointwise, _Problem
+
+
+@pytest.fixture(scope="module")
+def small_sphere() -> hkmatch.Shape:
+    V, F = icosphere(2)  # 162 vertices: dense eigensolves are exact
+    V = V * np.array([1.3, 1.0, 0.8])
+    return hkmatch.Shape(V, F, name="ellipsoid")
+
+
+def test_biharmonic_distances_match_the_greens_function(small_sphere):
+    """d(x, y)² = (e_x − e_y)ᵀ G (e_x − e_y) with G the biharmonic Green's function."""
+    s = small_sphere
+    n = s.n_vertices
+    spec = s.spectrum(n - 1)
+    ids = np.array([0, 5, 17, 40, 99, 161])
+    d = landmarks.biharmonic_distances(spec, ids)
+    L, M = s.laplacian()
+    m = M.diagonal()
+    A = (L.toarray() / np.sqrt(m)[:, None]) / np.sqrt(m)[None, :]
+    Ap = np.linalg.pinv(A, hermitian=True)
+    G = (Ap @ Ap) / np.sqrt(m)[:, None] / np.sqrt(m)[None, :]
+    oracle = np.sqrt(
+        np.maximum(np.diag(G)[ids][:, None] + np.diag(G)[ids][None, :] - 2 * G[np.ix_(ids, ids)], 0)
+    )
+    # the spectrum misses only the largest eigenvalue, whose 1/λ² weight is negligible
+    np.testing.assert_allclose(d, oracle, rtol=5e-3, atol=1e-6)
+    assert np.all(np.diag(d) == 0) and np.allclose(d, d.T)
+
+
+def _face_gradient(V, tri, values):
+    """Gradient in the face plane from the two edge conditions and ∇g · n = 0."""
+    a, b, c = V[tri]
+    n = np.cross(b - a, c - a)
+    A = np.vstack([b - a, c - a, n])
+    rhs = np.array([values[1] - values[0], values[2] - values[0], 0.0])
+    return np.linalg.solve(A, rhs), n / np.linalg.norm(n), 0.5 * np.linalg.norm(n)
+
+
+def test_orientation_operator_matches_a_per_face_computation(small_sphere):
+    s = small_sphere
+    spec = s.spectrum(20)
+    f = spec.evecs[:, 3:5] + 0.3 * s.V_normalized[:, :2]  # two generic functions
+    ops = fmap.orientation_operators(s, spec, f, 8)
+    assert ops.shape == (2, 8, 8)
+    V = s.V_normalized
+    F, _, _ = fmap._face_frame(s)
+    oracle = np.zeros((2, 8, 8))
+    phi = spec.evecs[:, :8]
+    for tri in F:
+        for d in range(2):
+            gf, n, area = _face_gradient(V, tri, f[tri, d])
+            jf = np.cross(n, gf)
+            for b in range(8):
+                gb, _, _ = _face_gradient(V, tri, phi[tri, b])
+                oracle[d, :, b] += area / 3.0 * phi[tri].sum(axis=0) * float(jf @ gb)
+    np.testing.assert_allclose(ops, oracle, rtol=1e-9, atol=1e-12)
+
+
+def test_orientation_operators_change_sign_on_the_mirror_image(small_sphere):
+    s = small_sphere
+    mirrored = hkmatch.Shape(s.V * np.array([-1.0, 1.0, 1.0]), s.F[:, ::-1], name="mirror")
+    spec_a, spec_b = s.spectrum(12), mirrored.spectrum(12)
+    f = s.V_normalized[:, :1] ** 2 + s.V_normalized[:, 1:2]
+    # the same function and basis on both (eigenvectors are identical up to sign)
+    signs = np.sign(np.sum(spec_a.evecs * spec_b.evecs, axis=0))
+    np.testing.assert_allclose(spec_a.evecs, spec_b.evecs * signs, atol=1e-8)
+    oa = fmap.orientation_operators(s, spec_a, f, 12)[0]
+    ob = fmap.orientation_operators(mirrored, spec_b, f, 12)[0] * signs[:, None] * signs[None, :]
+    assert np.linalg.norm(oa) > 1e-3
+    np.testing.assert_allclose(ob, -oa, atol=1e-9 * np.linalg.norm(oa))
+
+
+def test_fit_recovers_a_permuted_copy(figure_source, figure_permuted):
+    tgt, truth = figure_permuted
+    pb = _Problem(figure_source, tgt, K_FIGURE, 16, None)
+    src_lm = np.array([2, 1019, 1160, 1989])
+    lm = np.stack([src_lm, truth[src_lm]], axis=1)
+    errors = {}
+    for sign in (1, 0):
+        C = fmap.fit(
+            figure_source, tgt, pb.ss, pb.ts, lm, fmap.descriptor_times(pb.times), orientation=sign
+        )
+        assert C.shape == (fmap.FIT_K, fmap.FIT_K)
+        np.testing.assert_allclose(np.abs(np.diag(C))[:10], 1.0, atol=0.05)
+        # k = 30 is coarse: images within a few edge lengths of the truth
+        errors[sign] = float(np.mean(hkmatch.geodesic_error(tgt, _pointwise(pb, C), truth)))
+    # heat kernels of 4 landmarks leave parts free to turn over; the orientation term
+    # pins them (measured: 0.029 without it)
+    assert errors[1] < 0.01 and errors[1] < 0.5 * errors[0]
+
+
+def test_descriptor_times_are_inner_samples():
+    t = np.geomspace(1e-3, 1.0, 16)
+    td = fmap.descriptor_times(t)
+    assert len(td) == 4 and td[0] > t[0] and td[-1] < t[-1] and np.all(np.isin(td, t))
+    np.testing.assert_array_equal(fmap.descriptor_times(t[:3]), t[:3])
+
+
+def test_landmark_sets_contain_the_truth_first(figure_source, figure_permuted):
+    tgt, truth = figure_permuted
+    pb = _Problem(figure_source, tgt, K_FIGURE, 16, None)
+    P = hkmatch.features(figure_source, k=pb.ss)
+    Q = hkmatch.features(tgt, k=pb.ts)
+    assert sorted(truth[P].tolist()) == sorted(Q.tolist())  # a copy: the same features
+    pp, qq = np.meshgrid(P, Q, indexing="ij")
+    pairs = np.stack([pp.ravel(), qq.ravel()], axis=1)
+    e1 = pb.energies(pairs[:, None, :], None, None).reshape(len(P), len(Q))
+    sets, inconsistency = landmarks.landmark_sets(
+        e1, P, Q, landmarks.biharmonic_distances(pb.ss, P), landmarks.biharmonic_distances(pb.ts, Q)
+    )
+    m = min(landmarks.SET_SIZE, len(P))
+    assert sets.shape[1:] == (m, 2) and len(sets) == len(inconsistency) >= 2
+    assert np.all(np.diff(inconsistency) >= 0)
+    np.testing.assert_array_equal(sets[0][:, 1], truth[sets[0][:, 0]])
+    assert inconsistency[0] < 1e-6 < inconsistency[1]
+    assert np.all(np.diff(sets[0][:, 0]) > 0)  # pairs in the order of their source ids
+    # a self-match without the identity
+    sets_s, _ = landmarks.landmark_sets(
+        np.where(P[:, None] == P[None, :], np.inf, 1.0),
+        P,
+        P,
+        landmarks.biharmonic_distances(pb.ss, P),
+        landmarks.biharmonic_distances(pb.ss, P),
+        exclude_identity=True,
+    )
+    assert not any(np.all(s[:, 0] == s[:, 1]) for s in sets_s)
