@@ -58,16 +58,19 @@ class Match:
         The ranked single-landmark table of the automatic search (empty when the
         landmarks were given).
     runner_up_ratio : float
-        Energy of the best clearly different solution over the chosen one's (>= 1
-        unless flip resolution preferred a higher-energy orientation). Close to 1:
-        an ambiguous, possibly mirrored, match. NaN when there was no alternative.
+        Quality score (heat-kernel distortion and small-time HKS error, each
+        relative to the best candidate's, summed) of the best clearly different
+        solution over the chosen one's, >= 1; with ``resolve_flips=False`` the
+        ratio of their energies.  Close to 1: an ambiguous match (a mirror image
+        or a front/back turn fits almost as well).  NaN when there was no
+        alternative (landmarks given).
     orientation : float
         Orientation consistency of the map in [-1, 1]: +1 preserves the surface
         orientation everywhere, -1 is a mirror image.
-    solutions : structured array (landmarks int64 (2, 2), energy float64, orientation float64)
-        Every two-landmark combination the automatic search scored, by energy
-        (empty when the landmarks were given); orientation is NaN where it was
-        not needed (energy beyond the flip pool).
+    solutions : structured array (landmarks int64 (m, 2), energy float64, orientation float64)
+        Every candidate landmark set the automatic search scored, by energy
+        (empty when the landmarks were given); orientation is NaN where the set
+        was not fitted (energy beyond the pool).
     times : (T,) float64
         The time samples (of the area-normalised shapes).
     timings : dict
