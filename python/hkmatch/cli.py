@@ -328,12 +328,17 @@ def _common(p: argparse.ArgumentParser) -> None:
 
 def _picture_options(p: argparse.ArgumentParser, flag: str, help: str) -> None:
     p.add_argument(flag, type=Path, metavar="PIC.png", help=help)
+    _view_options(p)
+
+
+def _view_options(p: argparse.ArgumentParser) -> None:
+    """``--views``, ``--size`` and ``--up`` of every command that draws."""
     p.add_argument(
         "--views",
         type=_views_arg,
         default=["front", "back"],
         metavar="V1,V2",
-        help="views of the picture (default front,back)",
+        help="views, e.g. front,back (default), left, right, top, bottom",
     )
     p.add_argument(
         "--size",
@@ -390,26 +395,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("target", type=Path)
     p.add_argument("map", type=Path, metavar="MAP")
     p.add_argument("-o", "--output", required=True, type=Path, help="the PNG to write")
-    p.add_argument(
-        "--views",
-        type=_views_arg,
-        default=["front", "back"],
-        metavar="V1,V2",
-        help="views, e.g. front,back (default), left, right, top, bottom",
-    )
-    p.add_argument(
-        "--size",
-        type=_size_arg,
-        default=None,
-        metavar="WxH",
-        help="image size in pixels (default 960 x 500 per view)",
-    )
-    p.add_argument(
-        "--up",
-        choices=["x", "y", "z", "-x", "-y", "-z"],
-        default=None,
-        help="coordinate axis drawn upright (default: the longest principal axis)",
-    )
+    _view_options(p)
     p.add_argument("--quiet", action="store_true", help="no messages")
     p.set_defaults(func=_cmd_show)
 
