@@ -65,6 +65,7 @@ def main() -> None:
             [py, str(Path(__file__).with_name("_pyfm_worker.py")), str(job), tmp],
             check=True,
             env=env,
+            stdout=sys.stderr,  # its progress lines; the table alone goes to stdout
         )
         pyfm_times = json.loads((Path(tmp) / "times.json").read_text())
         rows = []
