@@ -7,11 +7,12 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
 from . import fmap
 from .features import features
-from .heat import _check_ids, _check_times, default_times, heat_kernel
+from .heat import _check_ids, _check_times, default_times
 from .landmarks import biharmonic_distances, landmark_sets
 from .refine import refine_map
 from .shape import InputError, Shape, Spectrum, as_shape, outward_normals
@@ -35,8 +36,8 @@ DIFFERENT_SOLUTION = 0.1
 N_POOL = 4
 #: vertices per shape of the coarse refinement of the compared solutions
 POOL_REFINE_VERTICES = 1000
-#: relative distortion / HKS error below which two solutions count as equally good
-QUALITY_RESOLUTION = 0.005
+#: relative curvature error below which two solutions count as equally good
+QUALITY_RESOLUTION = 0.05
 
 
 @dataclass(frozen=True)
@@ -270,19 +271,6 @@ class _Orientation:
         return float(np.sum(self.src_sign * t) / den) if den > 0 else 0.0
 
 
-def _distortion_probe(pb: _Problem, n: int = 300) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Farthest-point probe vertices, mid-range times and the source heat kernel there."""
-    ids = pb.s_ids[_fps(pb.src.V_normalized[pb.s_ids], n)]
-    T = len(pb.times)
-    td = pb.times[np.unique(np.round(np.linspace(T / 4, 3 * T / 4, 5)).astype(int).clip(0, T - 1))]
-    return ids, td, _scaled_kernel(pb.src, pb.ss, ids, td)
-
-
-def _scaled_kernel(shape: Shape, spec: Spectrum, ids: np.ndarray, td: np.ndarray) -> np.ndarray:
-    """``t k_t(a, b)`` for all probe pairs, (T', p, p)."""
-    return heat_kernel(shape, ids, ids, td, spec) * td[:, None, None]
-
-
 def _pointwise(pb: _Problem, C: np.ndarray) -> np.ndarray:
     """Vertex map (file ids, -1 where unreferenced) of the functional map ``C``."""
     from .refine import _nearest
@@ -301,8 +289,31 @@ class _Candidate:
         self.initial = initial
         self.refined = refined
         self.orientation = 0.0
-        self.distortion = 0.0
-        self.hks_error = 0.0
+        self.curvature_error = 0.0
+
+
+def _mean_curvature(shape: Shape) -> np.ndarray:
+    """Signed mean curvature per vertex of the area-normalised shape, (n,) float64.
+
+    ``H = ½ ⟨M⁻¹ L x, n⟩`` with outward normals, averaged twice over the 1-ring: a
+    local descriptor at the scale of a few edges (a nose, toes, a thumb), finer
+    than the truncated spectrum resolves, and unchanged by bending elsewhere.
+    """
+    if "mean_curvature" not in shape._derived:
+        L, M = shape.laplacian()
+        m = M.diagonal()
+        lx = L @ shape.V_normalized
+        inv = np.divide(1.0, m, out=np.zeros_like(m), where=m > 0)
+        H = 0.5 * np.einsum("ij,ij->i", lx * inv[:, None], outward_normals(shape))
+        A = shape.adjacency().tocsr().astype(np.float64)
+        A = A + sp.identity(A.shape[0], format="csr")
+        deg = np.asarray(A.sum(axis=1)).ravel()
+        rep = shape.representative  # welded copies have no Laplacian row of their own
+        H = H[rep]
+        for _ in range(2):
+            H = ((A @ H) / np.maximum(deg, 1.0))[rep]
+        shape._derived["mean_curvature"] = H
+    return shape._derived["mean_curvature"]  # type: ignore[no-any-return]
 
 
 def _evaluate_pool(
@@ -317,20 +328,16 @@ def _evaluate_pool(
 
     Each set's orientation-aware functional map (:func:`hkmatch.fmap.fit`) gives a
     vertex map, refined by ZoomOut on ``POOL_REFINE_VERTICES`` samples; it is scored
-    by its orientation, by the relative distortion of ``t k_t(a, b)`` between 300
-    probe vertices at mid-range times (global structure) and by the relative error
-    of the HKS at the four smallest times over all vertices (fine detail: a face
-    for the back of a head, toes for heels).
+    by its orientation and by the relative error of the mean curvature it carries
+    over (:func:`_mean_curvature`) at the orientation test's vertices.  The heat
+    kernel at the resolved scales cannot tell a body from its front/back-turned
+    mirror image (orientation preserving, hands and feet swapped); the shape of a
+    face, of toes and of thumbs can.
     """
-    from .heat import hks as _hks
-
-    probe, td, k_src = _distortion_probe(pb)
-    need = np.union1d(np.union1d(probe, orient.query), sets[pool].reshape(-1, 2)[:, 0])
-    scale = float(np.mean(np.abs(k_src))) or 1.0
-    t_small = pb.times[: min(4, len(pb.times))]
-    h_src = _hks(pb.src, t_small, pb.ss)[need] * t_small
-    h_tgt = _hks(pb.tgt, t_small, pb.ts) * t_small
-    h_scale = float(np.mean(np.abs(h_src))) or 1.0
+    need = np.union1d(orient.query, sets[pool].reshape(-1, 2)[:, 0])
+    c_src = _mean_curvature(pb.src)[need]
+    c_tgt = _mean_curvature(pb.tgt)
+    c_scale = float(np.mean(np.abs(c_src))) or 1.0
     t_desc = fmap.descriptor_times(pb.times)
     out = []
     for r in pool:
@@ -341,24 +348,19 @@ def _evaluate_pool(
         )
         c = _Candidate(r, initial, ref)
         c.orientation = orient.score(ref[orient.query])
-        kt = _scaled_kernel(pb.tgt, pb.ts, ref[probe], td)
-        c.distortion = float(np.mean(np.abs(k_src - kt))) / scale
-        c.hks_error = float(np.mean(np.abs(h_src - h_tgt[ref[need]]))) / h_scale
+        c.curvature_error = float(np.mean(np.abs(c_src - c_tgt[ref[need]]))) / c_scale
         out.append(c)
     return out
 
 
 def _quality(cands: list[_Candidate]) -> np.ndarray:
-    """Score of each candidate, lower is better.
+    """Score of each candidate, lower is better: its curvature error over the best.
 
-    Distortion and HKS error (both relative errors), each divided by the pool's
-    best and summed: 2 for a candidate that is best at both.  Values below
-    ``QUALITY_RESOLUTION`` count as equal to it, so that two (nearly) exact
-    solutions, e.g. of a symmetric shape, score alike.
+    Errors below ``QUALITY_RESOLUTION`` count as equal to it, so that two (nearly)
+    exact solutions, e.g. of a symmetric shape, score alike.
     """
-    d = np.maximum([c.distortion for c in cands], QUALITY_RESOLUTION)
-    h = np.maximum([c.hks_error for c in cands], QUALITY_RESOLUTION)
-    return d / d.min() + h / h.min()
+    cu = np.maximum([c.curvature_error for c in cands], QUALITY_RESOLUTION)
+    return cu / cu.min()
 
 
 def _residuals(
