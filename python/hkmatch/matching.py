@@ -59,11 +59,11 @@ class Match:
         The ranked single-landmark table of the automatic search (empty when the
         landmarks were given).
     runner_up_ratio : float
-        Quality score (heat-kernel distortion and small-time HKS error, each
-        relative to the best candidate's, summed) of the best clearly different
-        solution over the chosen one's, >= 1; with ``resolve_flips=False`` the
-        ratio of their energies.  Close to 1: an ambiguous match (a mirror image
-        or a front/back turn fits almost as well).  NaN when there was no
+        Mean-curvature error (see :func:`match`, step 6) of the best clearly
+        different orientation-preserving solution over the chosen one's, >= 1;
+        with ``resolve_flips=False`` the ratio of their energies.  Close to 1:
+        an ambiguous match (a mirror image or a front/back turn fits almost as
+        well).  NaN when there was no
         alternative (landmarks given).
     orientation : float
         Orientation consistency of the map in [-1, 1]: +1 preserves the surface
@@ -428,11 +428,10 @@ def match(
        and scored: the orientation test (100 farthest-point cells of the
        source, 16 vertices each, their images averaged; the sign of
        ``n · (a − x) × (b − x)`` for triples of neighbouring cells compared
-       between source and target, in [-1, 1]), the relative distortion of
-       ``t k_t(a, b)`` between 300 probe vertices at mid-range times, and the
-       relative error of the HKS at the 4 smallest times.  Among the
-       orientation-preserving ones (score > 0) the lowest sum of distortion
-       and HKS error (each relative to the pool's best) wins.  Without
+       between source and target, in [-1, 1]) and the relative error of the
+       mean curvature ``½⟨M⁻¹ L x, n⟩`` (averaged over two rings) that the
+       map carries over at those vertices.  Among the orientation-preserving
+       ones (score > 0) the lowest curvature error wins.  Without
        ``resolve_flips`` there is no orientation term and the lowest ``E``
        wins.
     7. Propagation: the winner's vertex map (``distance`` is its L∞ residual in
