@@ -36,6 +36,9 @@ DIFFERENT_SOLUTION = 0.1
 N_POOL = 4
 #: vertices per shape of the coarse refinement of the compared solutions
 POOL_REFINE_VERTICES = 1000
+#: a solution counts as orientation preserving when its orientation score is at
+#: least this fraction of the best score in the pool
+ORIENTATION_BAR = 0.5
 #: relative curvature error below which two solutions count as equally good
 QUALITY_RESOLUTION = 0.05
 
@@ -431,7 +434,8 @@ def match(
        between source and target, in [-1, 1]) and the relative error of the
        mean curvature ``½⟨M⁻¹ L x, n⟩`` (averaged over two rings) that the
        map carries over at those vertices.  Among the orientation-preserving
-       ones (score > 0) the lowest curvature error wins.  Without
+       ones (score > 0 and at least half the pool's best) the lowest curvature
+       error wins.  Without
        ``resolve_flips`` there is no orientation term and the lowest ``E``
        wins.
     7. Propagation: the winner's vertex map (``distance`` is its L∞ residual in
@@ -658,8 +662,14 @@ def _search(
             same = [float(np.mean(c.refined[orient.query] == orient.query)) for c in evaluated]
             evaluated = [c for c, f in zip(evaluated, same) if f < 0.5] or evaluated
         if resolve_flips:
-            # keep the candidates whose orientation agrees with the fit's sign
-            agree = [c for c in evaluated if sign * c.orientation > 0] or evaluated
+            # keep the candidates whose orientation agrees with the fit's sign, at
+            # least ORIENTATION_BAR of the best agreement (part swaps score near 0)
+            top = max(sign * c.orientation for c in evaluated)
+            agree = [
+                c
+                for c in evaluated
+                if sign * c.orientation > 0 and sign * c.orientation >= ORIENTATION_BAR * top
+            ] or evaluated
             q = _quality(agree)
             e_agree = np.array([e_sets[c.index] for c in agree])
             order_q = np.lexsort((np.arange(len(agree)), e_agree, q))
