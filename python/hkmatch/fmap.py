@@ -45,6 +45,8 @@ W_LAPLACIAN = 0.1
 W_ORIENTATION = 0.01
 #: faces per block in the operator assembly (bounds the memory at large n)
 _FACE_BLOCK = 1 << 16
+#: largest basis cache (float64 values) kept on a shape: faces × k × (3 + 1)
+_CACHE_LIMIT = 1 << 24
 
 
 def _face_frame(shape: Shape) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -103,14 +105,32 @@ def orientation_operators(
     V = shape.V_normalized
     Phi = spectrum.evecs[:, :k]
     ops = np.zeros((descriptors.shape[1], k, k))
-    for a in range(0, len(F), _FACE_BLOCK):
+    # the basis part is the same for every descriptor set: kept on the shape when small
+    key = f"fmap_basis_{k}"
+    held = shape._derived.get(key)
+    cache = held[1] if held is not None and held[0] is spectrum else None
+    if cache is None and len(F) * k * 4 <= _CACHE_LIMIT:
+        cache = []
+        for a in range(0, len(F), _FACE_BLOCK):
+            Fb = F[a : a + _FACE_BLOCK]
+            ab = area[a : a + _FACE_BLOCK]
+            Gp = _gradients(V, Fb, n[a : a + _FACE_BLOCK], ab, Phi)
+            S = (Phi[Fb[:, 0]] + Phi[Fb[:, 1]] + Phi[Fb[:, 2]]) * (ab[:, None] / 3.0)
+            cache.append((Gp, S))
+        shape._derived[key] = (spectrum, cache)  # the spectrum it belongs to
+    for i, a in enumerate(range(0, len(F), _FACE_BLOCK)):
         sl = slice(a, a + _FACE_BLOCK)
         Fb, nb, ab = F[sl], n[sl], area[sl]
         Jf = np.cross(nb[:, None, :], _gradients(V, Fb, nb, ab, descriptors))
-        Gp = _gradients(V, Fb, nb, ab, Phi)
-        S = (Phi[Fb[:, 0]] + Phi[Fb[:, 1]] + Phi[Fb[:, 2]]) * (ab[:, None] / 3.0)
-        inner = np.einsum("fdc,fbc->fdb", Jf, Gp)
-        ops += np.einsum("fa,fdb->dab", S, inner)
+        if cache is not None:
+            Gp, S = cache[i]
+        else:
+            Gp = _gradients(V, Fb, nb, ab, Phi)
+            S = (Phi[Fb[:, 0]] + Phi[Fb[:, 1]] + Phi[Fb[:, 2]]) * (ab[:, None] / 3.0)
+        inner = np.matmul(Jf, Gp.transpose(0, 2, 1))  # (f, d, k): <n x grad f_d, grad phi_b>
+        d = inner.shape[1]
+        # Σ_f S[f, a] inner[f, d, b] as one GEMM
+        ops += (S.T @ inner.reshape(len(Fb), d * k)).reshape(k, d, k).transpose(1, 0, 2)
     return ops
 
 
