@@ -7,7 +7,6 @@ import json
 import os
 import platform
 import sys
-import tempfile
 import time
 import warnings
 from collections.abc import Sequence
@@ -16,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from ._atomic import write_atomic
 from .shape import InputError
 
 __all__ = ["main"]
@@ -46,32 +46,14 @@ def _versions() -> dict[str, str]:
     }
 
 
-def _write_atomic(path: Path, writer: Any) -> None:
-    """Write through a temporary file in the same folder, then rename over ``path``."""
-    path = Path(path)
-    directory = path.parent if str(path.parent) else Path(".")
-    if not directory.is_dir():
-        raise InputError(f"{path}: the folder {directory} does not exist")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=directory)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            writer(fh)
-        os.chmod(tmp, 0o644)  # mkstemp makes the file private
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def write_map(path: str | os.PathLike[str], mapping: np.ndarray) -> None:
     """Write a vertex map: ``.npy`` by suffix, else one id per line; atomically."""
     p = Path(path)
     arr = np.asarray(mapping, dtype=np.int64)
     if p.suffix.lower() == ".npy":
-        _write_atomic(p, lambda fh: np.save(fh, arr))
+        write_atomic(p, lambda fh: np.save(fh, arr))
     else:
-        _write_atomic(p, lambda fh: fh.write(("\n".join(map(str, arr.tolist())) + "\n").encode()))
+        write_atomic(p, lambda fh: fh.write(("\n".join(map(str, arr.tolist())) + "\n").encode()))
 
 
 def read_map(path: str | os.PathLike[str], n_source: int, n_target: int) -> np.ndarray:
@@ -195,7 +177,7 @@ def _write_outputs(m: Any, args: argparse.Namespace, inputs: dict[str, Any]) -> 
     """Write the optional JSON report, then the map (both atomically)."""
     if args.json:
         rep = _report(m, args, inputs)
-        _write_atomic(Path(args.json), lambda fh: fh.write(json.dumps(rep, indent=2).encode()))
+        write_atomic(Path(args.json), lambda fh: fh.write(json.dumps(rep, indent=2).encode()))
     write_map(args.output, m.map)
     if not args.quiet:
         print(f"{m!r}\nwrote {args.output}", file=sys.stderr)

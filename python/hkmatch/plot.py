@@ -23,7 +23,6 @@ back; the default draws both sides.
 from __future__ import annotations
 
 import os
-import tempfile
 import weakref
 from collections.abc import Sequence
 from pathlib import Path
@@ -31,6 +30,7 @@ from typing import Any, Union
 
 import numpy as np
 
+from ._atomic import write_atomic
 from .shape import InputError, Shape, as_shape
 
 __all__ = [
@@ -521,16 +521,7 @@ def _label(role: str, name: str | None) -> str:
 
 def _save(fig: Any, canvas_cls: Any, path: Path) -> None:
     canvas_cls(fig)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fig.savefig(fh, format="png", dpi=100)
-        os.chmod(tmp, 0o644)  # mkstemp makes the file private
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    write_atomic(path, lambda fh: fig.savefig(fh, format="png", dpi=100))
 
 
 def _panel(fig: Any, img: np.ndarray, x: int, y: int, title: str) -> None:
