@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 from conftest import K_FIGURE, icosphere
 from hkmatch import fmap, landmarks
-from hkmatch.matching import _pointwise, _Problem
+from hkmatch.propagation import Problem as _Problem
+from hkmatch.propagation import pointwise as _pointwise
 
 
 @pytest.fixture(scope="module")

@@ -93,6 +93,23 @@ def test_bad_options(figure_source, figure_permuted):
         hkmatch.match(figure_source, tgt, k=K_FIGURE, times=[0.1, -1.0])
     with pytest.raises(InputError, match=r"`source` must be a path"):
         hkmatch.match(None, tgt)
+    with pytest.raises(InputError, match=r"unknown option 'n_rescore'; the options are .*n_pool"):
+        hkmatch.match(figure_source, tgt, n_rescore=3)
+    with pytest.raises(InputError, match=r"`options` must be an hkmatch.MatchOptions, got dict"):
+        hkmatch.match(figure_source, tgt, options={"k": K_FIGURE})
+    with pytest.raises(InputError, match=r"`n_pool` must be an integer >= 1, got 0"):
+        hkmatch.MatchOptions(n_pool=0)
+
+
+def test_options_object_and_overrides(figure_match, figure_source, figure_permuted):
+    tgt, _ = figure_permuted
+    opts = hkmatch.MatchOptions(k=K_FIGURE, refine=False)
+    # keywords override the object's fields; the object itself is unchanged
+    m = hkmatch.match(figure_source, tgt, options=opts, refine=True)
+    np.testing.assert_array_equal(m.map, figure_match.map)
+    assert m.params == figure_match.params and opts.refine is False
+    m0 = hkmatch.match(figure_source, tgt, options=opts)
+    assert m0.params["refine"] is False and m0.params["k"] == K_FIGURE
 
 
 def test_demo_pair_geodesic_error(figure_pair, figure_source, figure_target):

@@ -12,12 +12,13 @@ from ._core import linf_nearest as _linf_nearest
 from .evaluate import geodesic_error
 from .features import features
 from .heat import default_times, heat_kernel, heat_kernel_map, hks
-from .matching import Match, match, symmetry
+from .matching import Match, MatchOptions, match, symmetry
 from .shape import InputError, Shape, ShapeWarning, Spectrum, as_shape
 
 __all__ = [
     "InputError",
     "Match",
+    "MatchOptions",
     "Shape",
     "ShapeWarning",
     "Spectrum",

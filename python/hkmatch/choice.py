@@ -1,0 +1,246 @@
+"""Flip and part-swap choice: which of the lowest-energy landmark sets to keep.
+
+Step 6 of :func:`hkmatch.match`.  The heat kernel is intrinsic: a body and its
+mirror image, or a body with its arms swapped, have (nearly) the same energy.  Each
+set of the pool gets an orientation-aware functional map (:func:`hkmatch.fmap.fit`),
+a vertex map and a coarse ZoomOut refinement, and is then judged by things the heat
+kernel at the resolved scales does not see:
+
+- the orientation test (:class:`OrientationTest`): +1 for a map that preserves the
+  surface orientation, -1 for a mirror image, near 0 for part swaps;
+- the mean-curvature error (:func:`mean_curvature`): how well the map carries the
+  shape of a face, of toes and of thumbs over; a front/back-turned body preserves
+  orientation but not that.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.spatial import cKDTree
+
+from . import fmap
+from .propagation import Problem, pointwise
+from .refine import refine_map
+from .shape import Shape, outward_normals
+
+__all__ = ["Candidate", "Choice", "OrientationTest", "choose", "evaluate_pool", "mean_curvature"]
+
+#: how far apart (in units of sqrt(target area)) two solutions' images must lie
+#: on average to count as clearly different solutions for ``runner_up_ratio``
+DIFFERENT_SOLUTION = 0.1
+#: vertices per shape of the coarse refinement of the compared solutions
+POOL_REFINE_VERTICES = 1000
+#: a solution counts as orientation preserving when its orientation score is at
+#: least this fraction of the best score in the pool
+ORIENTATION_BAR = 0.5
+#: relative curvature error below which two solutions count as equally good
+QUALITY_RESOLUTION = 0.05
+
+
+def _fps(points: np.ndarray, n: int, start: int = 0) -> np.ndarray:
+    """Euclidean farthest-point sampling (deterministic)."""
+    n = min(n, len(points))
+    chosen = np.empty(n, dtype=np.int64)
+    chosen[0] = start
+    d = np.linalg.norm(points - points[start], axis=1)
+    for i in range(1, n):
+        c = int(np.argmax(d))
+        chosen[i] = c
+        d = np.minimum(d, np.linalg.norm(points - points[c], axis=1))
+    return chosen
+
+
+class OrientationTest:
+    """Coarse-scale orientation test of a map.
+
+    The source is cut into ``n_cells`` cells around farthest-point samples; a
+    map is evaluated on up to ``per_cell`` vertices of every cell and each cell
+    is represented by the mean position and mean normal of its images, which
+    averages out the vertex-level noise of a heat-kernel map.  For triples of
+    neighbouring cells the sign of ``n · (a - x) × (b - x)`` on the source is
+    compared with the same on the target: +1 everywhere for an orientation
+    preserving map, -1 for a mirror image.
+    """
+
+    def __init__(
+        self, src: Shape, tgt: Shape, n_cells: int = 100, per_cell: int = 16, n_neighbors: int = 4
+    ) -> None:
+        ids = np.flatnonzero(src.referenced)
+        Vs = src.V_normalized
+        centres = ids[_fps(Vs[ids], n_cells)]
+        nc = len(centres)
+        _, label = cKDTree(Vs[centres]).query(Vs[ids])
+        order = np.random.default_rng(0).permutation(len(ids))
+        order = order[np.argsort(label[order], kind="stable")]
+        lab = label[order]
+        rank = np.arange(len(order)) - np.searchsorted(lab, lab)
+        keep = rank < per_cell
+        self.query = np.ascontiguousarray(ids[order[keep]])
+        self.cell = lab[keep]
+        self.counts = np.bincount(self.cell, minlength=nc).astype(np.float64)
+        kk = min(n_neighbors + 1, nc)
+        _, nb = cKDTree(Vs[centres]).query(Vs[centres], k=kk)
+        nb = np.atleast_2d(nb)[:, 1:]
+        ii, jj = np.triu_indices(nb.shape[1], 1)
+        self.x = np.repeat(np.arange(nc), len(ii))
+        self.a = nb[:, ii].ravel()
+        self.b = nb[:, jj].ravel()
+        self.src_sign = self._signed(Vs, outward_normals(src), self.query)
+        self.Vt = tgt.V_normalized
+        self.Nt = outward_normals(tgt)
+
+    def _mean(self, values: np.ndarray) -> np.ndarray:
+        out = np.zeros((len(self.counts), 3))
+        np.add.at(out, self.cell, values)
+        return out / np.maximum(self.counts, 1.0)[:, None]
+
+    def _signed(self, V: np.ndarray, N: np.ndarray, pts: np.ndarray) -> np.ndarray:
+        P, Nm = self._mean(V[pts]), self._mean(N[pts])
+        u, w = P[self.a] - P[self.x], P[self.b] - P[self.x]
+        c = np.einsum("ij,ij->i", Nm[self.x], np.cross(u, w))
+        scale = np.linalg.norm(u, axis=1) * np.linalg.norm(w, axis=1)
+        return np.divide(c, scale, out=np.zeros_like(c), where=scale > 0)
+
+    def score(self, image: np.ndarray) -> float:
+        """Orientation consistency in [-1, 1] of a map given on ``self.query``."""
+        t = self._signed(self.Vt, self.Nt, image)
+        den = float(np.sum(np.abs(self.src_sign) * np.abs(t)))
+        return float(np.sum(self.src_sign * t) / den) if den > 0 else 0.0
+
+
+def mean_curvature(shape: Shape) -> np.ndarray:
+    """Signed mean curvature per vertex of the area-normalised shape, (n,) float64.
+
+    ``H = ½ ⟨M⁻¹ L x, n⟩`` with outward normals, averaged twice over the 1-ring: a
+    local descriptor at the scale of a few edges (a nose, toes, a thumb), finer
+    than the truncated spectrum resolves, and unchanged by bending elsewhere.
+    """
+    if "mean_curvature" not in shape._derived:
+        L, M = shape.laplacian()
+        m = M.diagonal()
+        lx = L @ shape.V_normalized
+        inv = np.divide(1.0, m, out=np.zeros_like(m), where=m > 0)
+        H = 0.5 * np.einsum("ij,ij->i", lx * inv[:, None], outward_normals(shape))
+        A = shape.adjacency().tocsr().astype(np.float64)
+        A = A + sp.identity(A.shape[0], format="csr")
+        deg = np.asarray(A.sum(axis=1)).ravel()
+        rep = shape.representative  # welded copies have no Laplacian row of their own
+        H = H[rep]
+        for _ in range(2):
+            H = ((A @ H) / np.maximum(deg, 1.0))[rep]
+        shape._derived["mean_curvature"] = H
+    return shape._derived["mean_curvature"]  # type: ignore[no-any-return]
+
+
+class Candidate:
+    """One landmark set of the pool: its fitted map, coarse refinement and scores."""
+
+    def __init__(self, index: int, initial: np.ndarray, refined: np.ndarray) -> None:
+        self.index = index
+        self.initial = initial
+        self.refined = refined
+        self.orientation = 0.0
+        self.curvature_error = 0.0
+
+
+def evaluate_pool(
+    pb: Problem,
+    sets: np.ndarray,
+    pool: list[int],
+    orient: OrientationTest,
+    *,
+    orientation: int,
+) -> list[Candidate]:
+    """Fit, coarsely refine and score every landmark set of ``pool``.
+
+    Each set's orientation-aware functional map (:func:`hkmatch.fmap.fit`) gives a
+    vertex map, refined by ZoomOut on ``POOL_REFINE_VERTICES`` samples; it is scored
+    by its orientation and by the relative error of the mean curvature it carries
+    over (:func:`mean_curvature`) at the orientation test's vertices.
+    """
+    need = np.union1d(orient.query, sets[pool].reshape(-1, 2)[:, 0])
+    c_src = mean_curvature(pb.src)[need]
+    c_tgt = mean_curvature(pb.tgt)
+    c_scale = float(np.mean(np.abs(c_src))) or 1.0
+    t_desc = fmap.descriptor_times(pb.times)
+    out = []
+    for r in pool:
+        C = fmap.fit(pb.src, pb.tgt, pb.ss, pb.ts, sets[r], t_desc, orientation=orientation)
+        initial = pointwise(pb, C)
+        ref = refine_map(
+            pb.src, pb.tgt, initial, k=pb.ss.k, max_vertices=POOL_REFINE_VERTICES, points=need
+        )
+        c = Candidate(r, initial, ref)
+        c.orientation = orient.score(ref[orient.query])
+        c.curvature_error = float(np.mean(np.abs(c_src - c_tgt[ref[need]]))) / c_scale
+        out.append(c)
+    return out
+
+
+def _quality(cands: list[Candidate]) -> np.ndarray:
+    """Score of each candidate, lower is better: its curvature error over the best.
+
+    Errors below ``QUALITY_RESOLUTION`` count as equal to it, so that two (nearly)
+    exact solutions, e.g. of a symmetric shape, score alike.
+    """
+    cu = np.maximum([c.curvature_error for c in cands], QUALITY_RESOLUTION)
+    return cu / cu.min()
+
+
+@dataclass(frozen=True)
+class Choice:
+    """The chosen candidate, how clearly it won, and the orientation of every one scored."""
+
+    best: Candidate
+    runner_up_ratio: float
+    evaluated: list[Candidate]
+
+
+def choose(
+    pb: Problem,
+    sets: np.ndarray,
+    energies: np.ndarray,
+    pool: list[int],
+    orient: OrientationTest,
+    *,
+    resolve_flips: bool,
+    exclude_identity: bool,
+) -> Choice:
+    """Evaluate the pool and choose (see the module docs and :func:`hkmatch.match`, step 6)."""
+    # symmetry(): the self-map wanted is the mirror, orientation reversing
+    sign = (-1 if exclude_identity else 1) if resolve_flips else 0
+    evaluated = evaluate_pool(pb, sets, pool, orient, orientation=sign)
+    if exclude_identity:
+        same = [float(np.mean(c.refined[orient.query] == orient.query)) for c in evaluated]
+        evaluated = [c for c, f in zip(evaluated, same) if f < 0.5] or evaluated
+    if resolve_flips:
+        # keep the candidates whose orientation agrees with the fit's sign, at
+        # least ORIENTATION_BAR of the best agreement (part swaps score near 0)
+        top = max(sign * c.orientation for c in evaluated)
+        agree = [
+            c
+            for c in evaluated
+            if sign * c.orientation > 0 and sign * c.orientation >= ORIENTATION_BAR * top
+        ] or evaluated
+        q = _quality(agree)
+        e_agree = np.array([energies[c.index] for c in agree])
+        order_q = np.lexsort((np.arange(len(agree)), e_agree, q))
+        ranked = [agree[i] for i in order_q]
+        qual = q[order_q]
+    else:
+        ranked = sorted(evaluated, key=lambda c: (energies[c.index], c.index))
+        qual = np.array([energies[c.index] for c in ranked])
+    best = ranked[0]
+    # runner-up: the best-scored candidate whose map is clearly different
+    Vt = pb.tgt.V_normalized
+    ratio = float("nan")
+    for c, qv in zip(ranked[1:], qual[1:]):
+        gap = Vt[c.refined[orient.query]] - Vt[best.refined[orient.query]]
+        sep = float(np.linalg.norm(gap, axis=1).mean())
+        if sep > DIFFERENT_SOLUTION:
+            ratio = float(qv / qual[0]) if qual[0] > 0 else float("nan")
+            break
+    return Choice(best=best, runner_up_ratio=ratio, evaluated=evaluated)

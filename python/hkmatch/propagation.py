@@ -1,0 +1,130 @@
+"""Propagation: from landmarks (or a functional map) to a vertex map.
+
+The paper's propagation gives every source vertex the target vertex nearest to it
+in heat-kernel-map space, ``argmin_y ‖Φ(x) − Ψ(y)‖∞`` (Rust core); a functional map
+``C`` gives it the target vertex nearest in spectral coordinates,
+``argmin_y ‖Φs[x] C − Φt[y]‖₂`` (:func:`pointwise`).  :class:`Problem` holds both
+spectra restricted to the vertices some triangle uses, in the layout the Rust core
+takes, and the heat-kernel energies of landmark sets.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from .heat import _check_times, default_times
+from .shape import Shape, Spectrum
+
+__all__ = ["Problem", "pointwise", "residuals"]
+
+
+class Problem:
+    """Both spectra restricted to referenced vertices, ready for the Rust core."""
+
+    def __init__(self, src: Shape, tgt: Shape, k: int, n_times: int, times: Any) -> None:
+        self.src, self.tgt = src, tgt
+        self.ss: Spectrum = src.spectrum(k)
+        self.ts: Spectrum = tgt.spectrum(k)
+        if times is None:
+            self.times = default_times(self.ss, n_times)
+        else:
+            self.times = _check_times(times)
+        self._full: dict[tuple[bytes, bool], tuple[np.ndarray, np.ndarray]] = {}
+        # compact ids: only vertices some triangle uses take part
+        self.s_ids = np.flatnonzero(src.referenced)
+        self.t_ids = np.flatnonzero(tgt.referenced)
+        self.s_full = len(self.s_ids) == src.n_vertices
+        self.t_full = len(self.t_ids) == tgt.n_vertices
+        self.s_evecs = (
+            self.ss.evecs if self.s_full else np.ascontiguousarray(self.ss.evecs[self.s_ids])
+        )
+        self.t_evecs = (
+            self.ts.evecs if self.t_full else np.ascontiguousarray(self.ts.evecs[self.t_ids])
+        )
+        self.s_pos = np.full(src.n_vertices, -1, dtype=np.int64)
+        self.s_pos[self.s_ids] = np.arange(len(self.s_ids))
+        self.t_pos = np.full(tgt.n_vertices, -1, dtype=np.int64)
+        self.t_pos[self.t_ids] = np.arange(len(self.t_ids))
+
+    def compact(self, lm: np.ndarray) -> np.ndarray:
+        """Landmark pairs (..., 2) in file ids → compact ids."""
+        out = lm.copy()
+        out[..., 0] = self.s_pos[lm[..., 0]]
+        out[..., 1] = self.t_pos[lm[..., 1]]
+        return np.ascontiguousarray(out, dtype=np.int64)
+
+    def energies(
+        self, cands: np.ndarray, sample: np.ndarray | None, threads: int | None
+    ) -> np.ndarray:
+        """``E`` of every landmark set of ``cands`` (c, m, 2) on ``sample`` (all when None)."""
+        from . import _core
+
+        s = None if sample is None else np.ascontiguousarray(self.s_pos[sample])
+        return _core.landmark_energies(
+            self.s_evecs,
+            self.ss.evals,
+            self.t_evecs,
+            self.ts.evals,
+            self.times,
+            self.compact(cands),
+            s,
+            hks=False,
+            threads=threads,
+        )
+
+    def propagate_all(
+        self, lm: np.ndarray, hks: bool, threads: int | None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`propagate` of every referenced source vertex, remembered per landmark set."""
+        key = (np.asarray(lm, dtype=np.int64).tobytes(), bool(hks))
+        if key not in self._full:
+            self._full[key] = self.propagate(lm, hks, None if self.s_full else self.s_ids, threads)
+        return self._full[key]
+
+    def propagate(
+        self, lm: np.ndarray, hks: bool, query: np.ndarray | None, threads: int | None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Map source vertices (file ids; all when None) → target file ids and residuals."""
+        from . import _core
+
+        q = None if query is None else np.ascontiguousarray(self.s_pos[query])
+        idx, dist = _core.propagate(
+            self.s_evecs,
+            self.ss.evals,
+            self.t_evecs,
+            self.ts.evals,
+            self.times,
+            self.compact(lm),
+            hks=hks,
+            query=q,
+            threads=threads,
+        )
+        return self.t_ids[idx], dist
+
+
+def pointwise(pb: Problem, C: np.ndarray) -> np.ndarray:
+    """Vertex map (file ids, -1 where unreferenced) of the functional map ``C``."""
+    from .refine import _nearest
+
+    kf = C.shape[0]
+    full = np.full(pb.src.n_vertices, -1, dtype=np.int64)
+    full[pb.s_ids] = pb.t_ids[_nearest(pb.ss.evecs[pb.s_ids, :kf] @ C, pb.ts.evecs[pb.t_ids, :kf])]
+    return full
+
+
+def residuals(
+    pb: Problem, lm: np.ndarray, hks: bool, image: np.ndarray, threads: int | None
+) -> np.ndarray:
+    """L∞ residual ``‖Φ(x) − Ψ(image[x])‖∞`` of every referenced source vertex."""
+    from . import _core
+
+    c = pb.compact(lm)
+    phi = _core.heat_kernel_map(
+        pb.s_evecs, pb.ss.evals, pb.times, np.ascontiguousarray(c[:, 0]), hks=hks, threads=threads
+    )
+    psi = _core.heat_kernel_map(
+        pb.t_evecs, pb.ts.evals, pb.times, np.ascontiguousarray(c[:, 1]), hks=hks, threads=threads
+    )
+    return np.max(np.abs(phi - psi[pb.t_pos[image]]), axis=1)
