@@ -19,12 +19,13 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
+import scipy.sparse.linalg as spla
 from scipy.spatial import cKDTree
 
 from . import fmap
 from .propagation import Problem, pointwise
-from .refine import refine_map
-from .shape import Shape, outward_normals
+from .refine import _subsample, refine_map
+from .shape import Shape, Spectrum, outward_normals
 
 __all__ = ["Candidate", "Choice", "OrientationTest", "choose", "evaluate_pool", "mean_curvature"]
 
@@ -35,9 +36,11 @@ DIFFERENT_SOLUTION = 0.1
 POOL_REFINE_VERTICES = 1000
 #: a solution counts as orientation preserving when its orientation score is at
 #: least this fraction of the best score in the pool
-ORIENTATION_BAR = 0.5
+ORIENTATION_BAR = 0.8
 #: relative curvature error below which two solutions count as equally good
 QUALITY_RESOLUTION = 0.05
+#: diffusion time of the compared curvature, in units of 1 / λ_k (see curvature_time)
+CURVATURE_TIME = 2.0
 
 
 def _fps(points: np.ndarray, n: int, start: int = 0) -> np.ndarray:
@@ -111,36 +114,52 @@ class OrientationTest:
         return float(np.sum(self.src_sign * t) / den) if den > 0 else 0.0
 
 
-def mean_curvature(shape: Shape) -> np.ndarray:
-    """Signed mean curvature per vertex of the area-normalised shape, (n,) float64.
+def curvature_time(spectrum: Spectrum) -> float:
+    """Diffusion time ``CURVATURE_TIME / λ_k`` of the curvature compared by the choice.
 
-    ``H = ½ ⟨M⁻¹ L x, n⟩`` with outward normals, averaged twice over the 1-ring: a
-    local descriptor at the scale of a few edges (a nose, toes, a thumb), finer
-    than the truncated spectrum resolves, and unchanged by bending elsewhere.
+    Just below the finest scale the truncated spectrum resolves (the heat-kernel map
+    starts at ``4 ln 10 / λ_k``): the scale of a foot, a face or a thumb, large
+    against the vertex-level noise of a coarsely refined map and small against the
+    limbs that an intrinsic symmetry exchanges.
     """
-    if "mean_curvature" not in shape._derived:
+    lam = float(spectrum.evals[-1])
+    return CURVATURE_TIME / lam if lam > 0 else 0.0
+
+
+def mean_curvature(shape: Shape, t: float = 0.0) -> np.ndarray:
+    """Signed mean curvature per vertex of the area-normalised shape, smoothed, (n,) float64.
+
+    ``H = ½ ⟨M⁻¹ L x, n⟩`` with outward normals, diffused for time ``t`` by one
+    implicit heat step ``(M + t L) H_t = M H`` (conjugate gradients, Jacobi
+    preconditioned; ``t = 0``: unsmoothed).  Intrinsic time on the area-normalised
+    shape, so the same at every resolution.
+    """
+    key = ("mean_curvature", float(t))
+    if key not in shape._derived:
         L, M = shape.laplacian()
         m = M.diagonal()
         lx = L @ shape.V_normalized
         inv = np.divide(1.0, m, out=np.zeros_like(m), where=m > 0)
         H = 0.5 * np.einsum("ij,ij->i", lx * inv[:, None], outward_normals(shape))
-        A = shape.adjacency().tocsr().astype(np.float64)
-        A = A + sp.identity(A.shape[0], format="csr")
-        deg = np.asarray(A.sum(axis=1)).ravel()
-        rep = shape.representative  # welded copies have no Laplacian row of their own
-        H = H[rep]
-        for _ in range(2):
-            H = ((A @ H) / np.maximum(deg, 1.0))[rep]
-        shape._derived["mean_curvature"] = H
-    return shape._derived["mean_curvature"]  # type: ignore[no-any-return]
+        if t > 0:
+            # welded copies and unreferenced vertices have empty rows: keep them fixed
+            A = (M + t * L).tocsr()
+            d = A.diagonal()
+            empty = d <= 0
+            A = A + sp.diags(empty.astype(np.float64))
+            d = np.where(empty, 1.0, d)
+            x, _ = spla.cg(A, m * H, x0=H, rtol=1e-6, maxiter=2000, M=sp.diags(1.0 / d))
+            H = x
+        shape._derived[key] = H[shape.representative]
+    return shape._derived[key]  # type: ignore[no-any-return]
 
 
 class Candidate:
-    """One landmark set of the pool: its fitted map, coarse refinement and scores."""
+    """One landmark set of the pool: its functional map, coarse refinement and scores."""
 
-    def __init__(self, index: int, initial: np.ndarray, refined: np.ndarray) -> None:
+    def __init__(self, index: int, fmap: np.ndarray, refined: np.ndarray) -> None:
         self.index = index
-        self.initial = initial
+        self.fmap = fmap
         self.refined = refined
         self.orientation = 0.0
         self.curvature_error = 0.0
@@ -162,18 +181,28 @@ def evaluate_pool(
     over (:func:`mean_curvature`) at the orientation test's vertices.
     """
     need = np.union1d(orient.query, sets[pool].reshape(-1, 2)[:, 0])
-    c_src = mean_curvature(pb.src)[need]
-    c_tgt = mean_curvature(pb.tgt)
-    c_scale = float(np.mean(np.abs(c_src))) or 1.0
+    t_curv = curvature_time(pb.ss)
+    c_src = mean_curvature(pb.src, t_curv)[need]
+    c_tgt = mean_curvature(pb.tgt, t_curv)
+    c_scale = float(np.mean(np.abs(c_src - c_src.mean()))) or 1.0
     t_desc = fmap.descriptor_times(pb.times)
+    # the coarse refinement reads the initial map on its samples only (every iteration
+    # but the last; the last starts from the samples' images): map just those
+    rows = None
+    if max(len(pb.s_ids), len(pb.t_ids)) > POOL_REFINE_VERTICES:
+        rows = _subsample(pb.src.V, pb.s_ids, POOL_REFINE_VERTICES)
     out = []
     for r in pool:
         C = fmap.fit(pb.src, pb.tgt, pb.ss, pb.ts, sets[r], t_desc, orientation=orientation)
-        initial = pointwise(pb, C)
         ref = refine_map(
-            pb.src, pb.tgt, initial, k=pb.ss.k, max_vertices=POOL_REFINE_VERTICES, points=need
+            pb.src,
+            pb.tgt,
+            pointwise(pb, C, rows),
+            k=pb.ss.k,
+            max_vertices=POOL_REFINE_VERTICES,
+            points=need,
         )
-        c = Candidate(r, initial, ref)
+        c = Candidate(r, C, ref)
         c.orientation = orient.score(ref[orient.query])
         c.curvature_error = float(np.mean(np.abs(c_src - c_tgt[ref[need]]))) / c_scale
         out.append(c)

@@ -26,7 +26,7 @@ import numpy as np
 
 from .choice import OrientationTest, choose
 from .heat import _check_ids, _check_times
-from .propagation import Problem, residuals
+from .propagation import Problem, pointwise, residuals
 from .refine import refine_map
 from .search import CANDIDATE_DTYPE, search, solution_dtype
 from .shape import InputError, as_shape
@@ -269,11 +269,13 @@ def match(
        farthest-point cells of the source, 16 vertices each, their images
        averaged; the sign of ``n · (a − x) × (b − x)`` for triples of
        neighbouring cells compared between source and target, in [-1, 1]) and
-       the relative error of the mean curvature ``½⟨M⁻¹ L x, n⟩`` (averaged
-       over two rings) that the map carries over at those vertices.  Among the
-       orientation-preserving ones (score > 0 and at least half the pool's
-       best) the lowest curvature error wins.  Without ``resolve_flips`` there
-       is no orientation term and the lowest ``E`` wins.
+       the relative error of the mean curvature ``½⟨M⁻¹ L x, n⟩`` that the map
+       carries over at those vertices, the curvature smoothed by one implicit
+       heat step at time ``2 / λ_k`` (the scale of a foot or a face, just below
+       what the spectrum resolves).  Among the orientation-preserving ones
+       (score > 0 and at least 0.8 of the pool's best) the lowest curvature
+       error wins.  Without ``resolve_flips`` there is no orientation term and
+       the lowest ``E`` wins.
     7. Propagation (:mod:`hkmatch.propagation`): the winner's vertex map
        (``distance`` is its L∞ residual in the heat-kernel-map space of its
        landmarks, with the HKS block when ``hks``).
@@ -352,7 +354,7 @@ def match(
             scores[c.index] = c.orientation
         cands, sols, ratio = found.candidates, found.solutions(scores), ch.runner_up_ratio
         chosen, energy = found.sets[ch.best.index], float(found.energies[ch.best.index])
-        initial = ch.best.initial
+        initial = pointwise(pb, ch.best.fmap)
     else:
         chosen = lm_user
         with prog.stage("energy"):

@@ -104,13 +104,22 @@ class Problem:
         return self.t_ids[idx], dist
 
 
-def pointwise(pb: Problem, C: np.ndarray) -> np.ndarray:
-    """Vertex map (file ids, -1 where unreferenced) of the functional map ``C``."""
+def pointwise(pb: Problem, C: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
+    """Vertex map (file ids, -1 where unreferenced) of the functional map ``C``.
+
+    ``rows`` (referenced source ids): map only those; every other referenced vertex
+    gets a placeholder (the first referenced target vertex), for a consumer that
+    reads the map on ``rows`` alone.
+    """
     from .refine import _nearest
 
     kf = C.shape[0]
     full = np.full(pb.src.n_vertices, -1, dtype=np.int64)
-    full[pb.s_ids] = pb.t_ids[_nearest(pb.ss.evecs[pb.s_ids, :kf] @ C, pb.ts.evecs[pb.t_ids, :kf])]
+    if rows is None:
+        rows = pb.s_ids
+    else:
+        full[pb.s_ids] = pb.t_ids[0]
+    full[rows] = pb.t_ids[_nearest(pb.ss.evecs[rows, :kf] @ C, pb.ts.evecs[pb.t_ids, :kf])]
     return full
 
 
