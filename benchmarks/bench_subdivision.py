@@ -1,6 +1,7 @@
 """The same pairs at two resolutions: each mesh and its 4x subdivision must match alike.
 
     python benchmarks/bench_subdivision.py scape [--every 8] [--limit N] [--shuffle]
+    python benchmarks/bench_subdivision.py scape --pair mesh055:mesh052 [--pair ...]
 
 Every pair of the dataset (every K-th) is matched by ``hkmatch.match`` with its
 defaults twice: on the meshes as given and on both meshes subdivided once with
@@ -57,12 +58,15 @@ def main() -> None:
     ap.add_argument("--every", type=int, default=8, help="every K-th pair (default 8)")
     ap.add_argument("--limit", type=int, help="at most N pairs")
     ap.add_argument("--shuffle", action="store_true", help="permute the new vertices")
+    ap.add_argument(
+        "--pair", action="append", default=[], metavar="SRC:TGT", help="these pairs instead"
+    )
     a = ap.parse_args()
     data = Path(
         os.environ.get("HKMATCH_DATA", Path(__file__).resolve().parents[2] / "shared" / "data")
     )
     b = load_benchmark(data / a.dataset)
-    pairs = b.pairs[:: a.every][: a.limit]
+    pairs = [tuple(p.split(":", 1)) for p in a.pair] or b.pairs[:: a.every][: a.limit]
     coarse: dict[str, Shape] = {}
     fine: dict[str, Shape] = {}
 
