@@ -135,3 +135,33 @@ def test_landmark_sets_contain_the_truth_first(figure_source, figure_permuted):
         exclude_identity=True,
     )
     assert not any(np.all(s[:, 0] == s[:, 1]) for s in sets_s)
+
+
+def test_pointwise_descent_matches_the_exhaustive_search(
+    figure_source, figure_permuted, monkeypatch
+):
+    # large pairs: exhaustive search on samples, then descent on the target's edges;
+    # oracle: the exhaustive search of every vertex
+    from hkmatch import propagation
+
+    tgt, truth = figure_permuted
+    pb = _Problem(figure_source, tgt, K_FIGURE, 16, None)
+    k = 20
+    mass = figure_source.laplacian()[1].diagonal()
+    C = pb.ss.evecs[:, :k].T @ (mass[:, None] * pb.ts.evecs[truth, :k])
+    C += 0.02 * np.random.default_rng(0).standard_normal(C.shape)  # not exactly on vertices
+    exhaustive = _pointwise(pb, C)
+    monkeypatch.setattr(propagation, "POINTWISE_DIRECT", 0)
+    monkeypatch.setattr(propagation, "POINTWISE_SAMPLES", 200)
+    fast = _pointwise(pb, C)
+    assert np.mean(fast == exhaustive) > 0.9
+    q = pb.ss.evecs[:, :k] @ C
+
+    def residual(m: np.ndarray) -> float:
+        return float(np.linalg.norm(q - pb.ts.evecs[m, :k], axis=1).mean())
+
+    assert residual(exhaustive) <= residual(fast) < 1.02 * residual(exhaustive)
+    # rows: only those are mapped, the rest hold a placeholder
+    rows = np.arange(0, figure_source.n_vertices, 7)
+    part = _pointwise(pb, C, rows)
+    np.testing.assert_array_equal(part[rows], exhaustive[rows])

@@ -27,7 +27,7 @@ import numpy as np
 from .choice import OrientationTest, choose
 from .heat import _check_ids, _check_times
 from .propagation import Problem, pointwise, residuals
-from .refine import refine_map
+from .refine import _subsample, refine_map
 from .search import CANDIDATE_DTYPE, search, solution_dtype
 from .shape import InputError, as_shape
 
@@ -207,6 +207,14 @@ def _options(options: MatchOptions | None, values: dict[str, Any]) -> MatchOptio
     return dataclasses.replace(options, **values) if options else MatchOptions(**values)
 
 
+def _refine_rows(pb: Problem, opt: MatchOptions) -> np.ndarray | None:
+    """The source vertices whose initial image :func:`refine_map` reads (None: all)."""
+    n = opt.refine_vertices
+    if n is None or max(len(pb.s_ids), len(pb.t_ids)) <= n:
+        return None
+    return _subsample(pb.src.V, pb.s_ids, n)
+
+
 def _user_landmarks(landmarks: Any, src: Any, tgt: Any) -> np.ndarray:
     lm = np.asarray(landmarks)
     if lm.ndim == 1 and lm.size == 2:
@@ -328,7 +336,6 @@ def match(
     cands = np.zeros(0, dtype=CANDIDATE_DTYPE)
     sols = np.zeros(0, dtype=solution_dtype(2))
     ratio = float("nan")
-    initial = None
     if lm_user is None:
         found = search(
             pb,
@@ -354,21 +361,25 @@ def match(
             scores[c.index] = c.orientation
         cands, sols, ratio = found.candidates, found.solutions(scores), ch.runner_up_ratio
         chosen, energy = found.sets[ch.best.index], float(found.energies[ch.best.index])
-        initial = pointwise(pb, ch.best.fmap)
     else:
         chosen = lm_user
         with prog.stage("energy"):
             energy = float(pb.energies(chosen[None], None, threads)[0])
     with prog.stage("propagation"):
         full_dist = np.full(src.n_vertices, np.inf)
-        if initial is None:
+        if lm_user is not None:
             img, dist = pb.propagate_all(chosen, bool(opt.hks), threads)
             full_map = np.full(src.n_vertices, -1, dtype=np.int64)
             full_map[pb.s_ids] = img
             full_dist[pb.s_ids] = dist
         else:
-            full_map = initial
-            full_dist[pb.s_ids] = residuals(pb, chosen, bool(opt.hks), initial[pb.s_ids], threads)
+            # a subsampling refinement reads the map on its samples only
+            rows = _refine_rows(pb, opt) if opt.refine else None
+            full_map = pointwise(pb, ch.best.fmap, rows)
+            if rows is None:
+                full_dist[pb.s_ids] = residuals(
+                    pb, chosen, bool(opt.hks), full_map[pb.s_ids], threads
+                )
     if opt.refine:
         with prog.stage("refinement"):
             full_map = refine_map(src, tgt, full_map, k=opt.k, max_vertices=opt.refine_vertices)

@@ -104,22 +104,44 @@ class Problem:
         return self.t_ids[idx], dist
 
 
+#: above this many (source x target) vertex pairs, :func:`pointwise` of every vertex
+#: searches exhaustively only for POINTWISE_SAMPLES samples and descends from there
+POINTWISE_DIRECT = 20_000**2
+#: samples per shape of that search
+POINTWISE_SAMPLES = 5000
+
+
 def pointwise(pb: Problem, C: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
     """Vertex map (file ids, -1 where unreferenced) of the functional map ``C``.
 
-    ``rows`` (referenced source ids): map only those; every other referenced vertex
-    gets a placeholder (the first referenced target vertex), for a consumer that
-    reads the map on ``rows`` alone.
+    Every source vertex ``x`` takes ``argmin_y ‖Φs[x] C − Φt[y]‖₂``.  ``rows``
+    (referenced source ids): map only those; every other referenced vertex gets a
+    placeholder (the first referenced target vertex), for a consumer that reads
+    the map on ``rows`` alone.  On large pairs (more than ``POINTWISE_DIRECT``
+    vertex pairs) the exhaustive search runs on ``POINTWISE_SAMPLES`` samples of
+    each shape; every vertex starts from the image of its nearest sample (in 3-D)
+    and descends on the target's edge graph, ``O(n)`` instead of ``O(n_s n_t)``.
     """
-    from .refine import _nearest
+    from scipy.spatial import cKDTree
+
+    from .refine import _descend, _nearest, _neighbours, _subsample
 
     kf = C.shape[0]
     full = np.full(pb.src.n_vertices, -1, dtype=np.int64)
-    if rows is None:
-        rows = pb.s_ids
-    else:
+    phi_t = pb.ts.evecs[:, :kf]
+    if rows is not None:
         full[pb.s_ids] = pb.t_ids[0]
-    full[rows] = pb.t_ids[_nearest(pb.ss.evecs[rows, :kf] @ C, pb.ts.evecs[pb.t_ids, :kf])]
+        full[rows] = pb.t_ids[_nearest(pb.ss.evecs[rows, :kf] @ C, phi_t[pb.t_ids])]
+        return full
+    if len(pb.s_ids) * len(pb.t_ids) <= POINTWISE_DIRECT:
+        full[pb.s_ids] = pb.t_ids[_nearest(pb.ss.evecs[pb.s_ids, :kf] @ C, phi_t[pb.t_ids])]
+        return full
+    ss = _subsample(pb.src.V, pb.s_ids, POINTWISE_SAMPLES)
+    ts = _subsample(pb.tgt.V, pb.t_ids, POINTWISE_SAMPLES)
+    start = ts[_nearest(pb.ss.evecs[ss, :kf] @ C, phi_t[ts])]
+    _, near = cKDTree(pb.src.V[ss]).query(pb.src.V[pb.s_ids])
+    query = pb.ss.evecs[pb.s_ids, :kf] @ C
+    full[pb.s_ids] = _descend(query, phi_t, _neighbours(pb.tgt), start[near])
     return full
 
 
