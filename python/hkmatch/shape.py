@@ -26,6 +26,11 @@ __all__ = ["InputError", "Shape", "ShapeWarning", "Spectrum", "as_shape"]
 
 #: bump when the spectrum computation changes, so stale cache files are not reused
 _CACHE_VERSION = "1"
+#: ``Shape.spectrum(solver=...)``: the multilevel subspace iteration (``hkmatch._eigen``),
+#: the exact shift-invert Lanczos solve, or "auto" (fast from ``_FAST_MIN`` vertices on)
+_SOLVERS = ("auto", "fast", "exact")
+#: below this many (referenced) vertices "auto" uses the exact solve (it is as fast there)
+_FAST_MIN = 8000
 #: below this many vertices the generalised eigenproblem is solved densely
 _DENSE_LIMIT = 300
 _SUFFIXES = {".off", ".ply", ".obj", ".stl"}
@@ -147,6 +152,8 @@ class Shape:
         Crane (2020) from the optional ``robust-laplacian`` package (``pip
         install robust-laplacian``), which stays a proper (positive-weight)
         Laplacian on needle triangles and non-manifold meshes.
+    eigensolver : {"auto", "fast", "exact"}, optional
+        The default ``solver`` of :meth:`spectrum` for this shape.
 
     Attributes
     ----------
@@ -203,6 +210,7 @@ class Shape:
         label: str | None = None,
         min_component_area: float = 0.01,
         laplacian: str = "cotangent",
+        eigensolver: str | None = None,
     ) -> None:
         label = label or name or "shape"
         self._label = label
@@ -210,7 +218,7 @@ class Shape:
         self.name = name
         self.path: Path | None = None
         self.cache_dir = cache_dir
-        self._spectra: dict[int, Spectrum] = {}
+        self._spectra: dict[tuple[int, str], Spectrum] = {}
         self._derived: dict[str, Any] = {}
         if not (
             isinstance(min_component_area, (int, float, np.floating))
@@ -225,6 +233,12 @@ class Shape:
                 f"`laplacian` must be one of {', '.join(map(repr, _LAPLACIANS))}, got {laplacian!r}"
             )
         self.laplacian_type = laplacian
+        if eigensolver is not None and eigensolver not in _SOLVERS:
+            raise InputError(
+                f"`eigensolver` must be one of {', '.join(map(repr, _SOLVERS))}, "
+                f"got {eigensolver!r}"
+            )
+        self.eigensolver = eigensolver
         areas = face_areas(self.V, self.F)
         if not float(areas.sum()) > 0:
             raise InputError(f"{label}: the mesh has zero total area")
@@ -548,9 +562,11 @@ class Shape:
         return self._derived["lap"]
 
     # -- spectrum -------------------------------------------------------------------
-    def _cache_key(self, k: int) -> str:
+    def _cache_key(self, k: int, solver: str = "exact") -> str:
         h = hashlib.sha256()
         h.update(f"hkmatch-spectrum-v{_CACHE_VERSION};k={k};".encode())
+        if solver != "exact":  # exact spectra keep their old keys
+            h.update(f"solver={solver};".encode())
         h.update(self.V.tobytes())
         h.update(b";F;")
         h.update(self.F.tobytes())
@@ -562,7 +578,12 @@ class Shape:
         return h.hexdigest()[:32]
 
     def spectrum(
-        self, k: int = 100, *, cache_dir: str | os.PathLike[str] | None = None
+        self,
+        k: int = 100,
+        *,
+        cache_dir: str | os.PathLike[str] | None = None,
+        solver: str | None = None,
+        threads: int | None = None,
     ) -> Spectrum:
         """The ``k`` smallest eigenpairs of the cotangent Laplacian, cached.
 
@@ -573,42 +594,71 @@ class Shape:
         cache_dir : str or Path, optional
             Directory of the disk cache; defaults to the shape's ``cache_dir``, then to
             the ``HKMATCH_CACHE`` environment variable.  Files are keyed by a hash of
-            ``V``, ``F`` and ``k``, written atomically and ignored (with a warning)
-            when unreadable.
+            ``V``, ``F``, ``k`` and the solver, written atomically and ignored (with a
+            warning) when unreadable.
+        solver : {"auto", "fast", "exact"}, optional
+            ``"fast"``: the multilevel subspace iteration of ``hkmatch._eigen``
+            (eigenvalues within 1e-3 relative, checked by a residual test on every
+            pair; when the test fails it falls back to the exact solve with a
+            :class:`ShapeWarning`).  ``"exact"``: shift-invert Lanczos (scipy
+            ``eigsh``).  ``"auto"`` (default): fast from 8000 referenced vertices
+            on, exact below.  Default: the shape's ``eigensolver``, then the
+            ``HKMATCH_EIGENSOLVER`` environment variable, then ``"auto"``.
+            Spectra of different solvers are cached apart and never mixed.
+        threads : int, optional
+            Bound on the BLAS/LAPACK threads of the computation (default: the BLAS
+            library's own setting).
 
         Returns
         -------
         Spectrum
         """
         k = _check_k(k, self)
-        if k in self._spectra:
-            return self._spectra[k]
-        for kk, s in self._spectra.items():  # a larger cached spectrum serves a smaller k
-            if kk > k:
+        solver = self._resolve_solver(solver)
+        key = (k, solver)
+        if key in self._spectra:
+            return self._spectra[key]
+        for (kk, sv), s in self._spectra.items():  # a larger cached spectrum serves a smaller k
+            if kk > k and sv == solver:
                 spec = Spectrum(
                     s.evals[:k].copy(), np.ascontiguousarray(s.evecs[:, :k]), min(s.n_zero, k)
                 )
-                self._spectra[k] = spec
+                self._spectra[key] = spec
                 return spec
         directory = cache_dir or self.cache_dir or os.environ.get("HKMATCH_CACHE") or None
-        path = Path(directory) / f"spectrum-{self._cache_key(k)}.npz" if directory else None
+        name = f"spectrum-{self._cache_key(k, solver)}.npz"
+        path = Path(directory) / name if directory else None
         cached = _read_cache(path, self) if path is not None else None
         if cached is None:
-            spec = self._compute_spectrum(k)
+            from . import _threads
+
+            with _threads.limit(threads):
+                spec = self._compute_spectrum(k, solver)
             if path is not None:
                 _write_cache(path, spec)
         else:
             spec = cached
-        self._spectra[k] = spec
+        self._spectra[key] = spec
         return spec
 
-    def _compute_spectrum(self, k: int) -> Spectrum:
+    def _resolve_solver(self, solver: str | None) -> str:
+        """The solver actually used: "fast" or "exact" (see :meth:`spectrum`)."""
+        choice = solver or self.eigensolver or os.environ.get("HKMATCH_EIGENSOLVER") or "auto"
+        if choice not in _SOLVERS:
+            raise InputError(
+                f"`solver` must be one of {', '.join(map(repr, _SOLVERS))}, got {choice!r}"
+            )
+        if choice == "auto":
+            return "fast" if int(self._active.sum()) >= _FAST_MIN else "exact"
+        return choice
+
+    def _compute_spectrum(self, k: int, solver: str = "exact") -> Spectrum:
         L, M = self.laplacian()
         act = np.flatnonzero(self._active)
         if len(act) < self.n_vertices:
             L = L[act][:, act]
             M = sp.diags(M.diagonal()[act])
-        evals, evecs = _eigensolve(L, M, k, self._label)
+        evals, evecs = _eigensolve(L, M, k, self._label, fast=solver == "fast")
         order = np.argsort(evals)
         evals = np.clip(evals[order], 0.0, None)
         evecs = evecs[:, order]
@@ -692,9 +742,13 @@ def _size(n_bytes: float) -> str:
 
 
 def _eigensolve(
-    L: sp.spmatrix, M: sp.spmatrix, k: int, label: str
+    L: sp.spmatrix, M: sp.spmatrix, k: int, label: str, *, fast: bool = False
 ) -> tuple[np.ndarray, np.ndarray]:
     """The ``k`` smallest pairs of ``L φ = λ M φ`` (dense below ``_DENSE_LIMIT``).
+
+    With ``fast``, the multilevel subspace iteration of :mod:`hkmatch._eigen` is
+    tried first; when its residual test fails the exact solve follows, with a
+    :class:`ShapeWarning`.
 
     A failure (no convergence, a singular factorisation) is retried once with a
     safer setting (a larger shift and more Lanczos vectors and iterations; for
@@ -721,6 +775,19 @@ def _eigensolve(
             f"{label}: the eigensolver failed for k={k} ({'; then '.join(errors)}); check the "
             "mesh for tiny components or degenerate triangles"
         )
+    if fast:
+        from ._eigen import NotConverged, fast_eigensolve
+
+        try:
+            res = fast_eigensolve(L, M.diagonal(), k)
+            return res.evals, res.evecs
+        except NotConverged as exc:
+            warnings.warn(
+                f"{label}: the fast eigensolver did not reach its tolerance ({exc}); "
+                "falling back to the exact shift-invert solve",
+                ShapeWarning,
+                stacklevel=4,
+            )
     _check_memory(n, k, label)
     rng = np.random.default_rng(0)
     v0 = rng.standard_normal(n)
