@@ -1,4 +1,4 @@
-"""Rust core of hkmatch (exact L∞ search, heat-kernel maps, landmark search, geodesics).
+"""Rust core of hkmatch (exact L∞ and L2 search, heat-kernel maps, landmark search, geodesics).
 
 All array arguments must be C-contiguous numpy arrays of the stated dtype
 (float64 or int64); anything else raises ``ValueError`` naming the argument.
@@ -12,6 +12,7 @@ from numpy.typing import NDArray
 __all__ = [
     "__version__",
     "heat_kernel_map",
+    "l2_nearest",
     "landmark_energies",
     "linf_nearest",
     "pair_geodesic",
@@ -30,6 +31,17 @@ def linf_nearest(
 
     With ``weights`` (d,), distances are ``max_j |w_j q_j - w_j x_j|``.
     Returns ``(index (n,) int64, distance (n,) float64)``; ties go to the lowest index.
+    """
+
+def l2_nearest(
+    query: NDArray[np.float64],
+    data: NDArray[np.float64],
+    threads: int | None = None,
+) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+    """Euclidean nearest neighbour of each row of ``query`` (n, d) among ``data`` (m, d).
+
+    Returns ``(index (n,) int64, distance (n,) float64)``; ties go to the lowest index
+    (exact up to near-ties within single-precision rounding of more than four rows).
     """
 
 def heat_kernel_map(

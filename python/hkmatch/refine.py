@@ -41,16 +41,10 @@ from typing import Any
 import numpy as np
 from scipy.spatial import cKDTree
 
+from . import _core, _threads
 from .shape import InputError, Shape
 
 __all__ = ["refine_map"]
-
-#: below this many coordinates the nearest neighbours come from a kd-tree; above it a
-#: kd-tree barely prunes and a blocked matrix product (brute force) is faster
-_KDTREE_MAX_DIM = 24
-#: rows of query x data distances held at once by the brute-force search
-_BLOCK = 1 << 22
-
 
 def _int_arg(value: Any, name: str, lo: int) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
@@ -61,25 +55,20 @@ def _int_arg(value: Any, name: str, lo: int) -> int:
 
 
 def _nearest(query: np.ndarray, data: np.ndarray) -> np.ndarray:
-    """Index of the Euclidean nearest row of ``data`` for every row of ``query``."""
+    """Index of the Euclidean nearest row of ``data`` for every row of ``query``.
+
+    The Rust core's blocked search (``_core.l2_nearest``: single-precision matrix
+    products, candidates re-ranked in double precision, ties to the lowest index),
+    on the thread budget of the enclosing ``match(threads=...)``.
+    """
     if query.shape[0] == 0:
         return np.zeros(0, dtype=np.int64)
-    if data.shape[1] <= _KDTREE_MAX_DIM:
-        _, idx = cKDTree(data).query(query, k=1, workers=-1)
-        return np.asarray(idx, dtype=np.int64)
-    # brute force in float32: argmin_y ‖y‖² − 2 q·y, in blocks of query rows (float32
-    # changes the answer only between near-ties: 0.01-0.04% of rows on SCAPE)
-    q32 = np.ascontiguousarray(query, dtype=np.float32)
-    d32 = np.ascontiguousarray(data, dtype=np.float32)
-    sq = np.einsum("ij,ij->i", d32, d32)
-    out = np.empty(query.shape[0], dtype=np.int64)
-    rows = max(1, _BLOCK // max(1, data.shape[0]))
-    for a in range(0, query.shape[0], rows):
-        g = q32[a : a + rows] @ d32.T
-        g *= -2.0
-        g += sq
-        out[a : a + rows] = np.argmin(g, axis=1)
-    return out
+    idx, _ = _core.l2_nearest(
+        np.ascontiguousarray(query, dtype=np.float64),
+        np.ascontiguousarray(data, dtype=np.float64),
+        threads=_threads.current(),
+    )
+    return idx
 
 
 def _descend(query: np.ndarray, data: np.ndarray, nbr: np.ndarray, start: np.ndarray) -> np.ndarray:
@@ -203,8 +192,8 @@ def refine_map(
     -----
     Cost per iteration: the functional map is ``O(n_s k²)``; the map recovery is a
     nearest-neighbour search of ``n_s`` queries among ``n_t`` points in ``kᵢ``
-    dimensions (kd-tree up to 24 dimensions, a blocked matrix product above, i.e.
-    ``O(n_s n_t kᵢ)``; ``max_vertices`` bounds ``n_s`` for all iterations but the last).
+    dimensions (the Rust core's blocked matrix-product search, ``O(n_s n_t kᵢ)``;
+    ``max_vertices`` bounds ``n_s`` for all iterations but the last).
     """
     if not isinstance(source, Shape):
         raise InputError(f"`source` must be an hkmatch.Shape, got {type(source).__name__}")
@@ -295,7 +284,8 @@ def refine_map(
         else:
             # every source vertex starts from the image of its nearest sample (in 3-D)
             # and descends on the target's edge graph to its nearest neighbour
-            _, near = cKDTree(source.V[sample]).query(source.V[final], workers=-1)
+            workers = _threads.current() or -1
+            _, near = cKDTree(source.V[sample]).query(source.V[final], workers=workers)
             Tq = _nearest(phi_s[sample, :ki] @ C, phi_t[data_it, :ki])
             start = data_it[Tq][near]
             out[final] = _descend(phi_s[final, :ki] @ C, phi_t[:, :ki], _neighbours(target), start)

@@ -1,4 +1,4 @@
-//! Pure-Rust core of hkmatch: exact L∞ nearest neighbours, heat-kernel maps,
+//! Pure-Rust core of hkmatch: exact L∞ and L2 nearest neighbours, heat-kernel maps,
 //! landmark search, dense-map propagation and mesh geodesics between vertex pairs.
 //!
 //! All entry points validate their inputs and return [`CoreError`] rather than
@@ -8,11 +8,13 @@
 pub mod error;
 pub mod geodesic;
 pub mod hkm;
+pub mod l2;
 pub mod linf;
 pub mod pool;
 
 pub use error::{CoreError, Result};
 pub use geodesic::{pair_geodesic, EdgeGraph};
 pub use hkm::{heat_kernel_map, landmark_energies, propagate, Spectrum};
+pub use l2::l2_nearest;
 pub use linf::{linf_nearest, LinfTree};
 pub use pool::check_threads;

@@ -178,6 +178,47 @@ fn linf_nearest<'py>(
     Ok((PyArray1::from_vec(py, idx), PyArray1::from_vec(py, dist)))
 }
 
+/// Euclidean nearest neighbour of each query row among the data rows.
+///
+/// Blocked single-precision matrix products find a few candidates per query,
+/// which are re-ranked with exact double-precision distances.
+///
+/// Parameters
+/// ----------
+/// query : (n, d) float64
+/// data : (m, d) float64
+/// threads : int, optional
+///     Number of threads (default: rayon's global pool).
+///
+/// Returns
+/// -------
+/// index : (n,) int64
+///     Row of ``data`` nearest to each query; ties go to the lowest index.
+/// distance : (n,) float64
+///     The Euclidean distance to it.
+#[pyfunction]
+#[pyo3(signature = (query, data, threads=None))]
+fn l2_nearest<'py>(
+    py: Python<'py>,
+    query: &Bound<'py, PyAny>,
+    data: &Bound<'py, PyAny>,
+    threads: Option<i64>,
+) -> PyResult<IndexAndDistance<'py>> {
+    let threads = core::check_threads(threads).py()?;
+    let q = array::<f64>(query, "query", 2, "(n, d)")?;
+    let x = array::<f64>(data, "data", 2, "(m, d)")?;
+    let d = q.shape()[1];
+    if x.shape()[1] != d {
+        return Err(PyValueError::new_err(format!(
+            "`data` must have as many columns as `query` ({d}), got shape {}",
+            shape_str(x.shape())
+        )));
+    }
+    let (qs, xs) = (slice(&q), slice(&x));
+    let (idx, dist) = py.detach(|| core::l2_nearest(qs, xs, d, threads)).py()?;
+    Ok((PyArray1::from_vec(py, idx), PyArray1::from_vec(py, dist)))
+}
+
 /// Heat-kernel map of a shape from landmark vertices.
 ///
 /// Parameters
@@ -405,11 +446,12 @@ fn pair_geodesic<'py>(
     Ok(PyArray1::from_vec(py, d))
 }
 
-/// Rust core of hkmatch (exact L∞ search, heat-kernel maps, landmark search, geodesics).
+/// Rust core of hkmatch (exact L∞ and L2 search, heat-kernel maps, landmark search, geodesics).
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     m.add_function(wrap_pyfunction!(linf_nearest, m)?)?;
+    m.add_function(wrap_pyfunction!(l2_nearest, m)?)?;
     m.add_function(wrap_pyfunction!(heat_kernel_map, m)?)?;
     m.add_function(wrap_pyfunction!(landmark_energies, m)?)?;
     m.add_function(wrap_pyfunction!(propagate, m)?)?;

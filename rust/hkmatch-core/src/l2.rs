@@ -1,0 +1,214 @@
+//! Euclidean (L2) nearest neighbour by blocked matrix products.
+//!
+//! In the 20–100 dimensions of spectral coordinates a kd-tree barely prunes, so
+//! the search is brute force arranged for the cache: `‖x‖² − 2 q·x` for a block
+//! of queries against a block of data rows is one small single-precision GEMM
+//! (`matrixmultiply::sgemm`), the `CANDIDATES` smallest values per query are kept,
+//! and those few are re-ranked with exact double-precision distances. The
+//! answer is the exact nearest row unless more than `CANDIDATES` rows lie
+//! within single-precision rounding of it (near-ties); ties go to the lowest
+//! index. Query blocks run in parallel on the rayon pool; the result does not
+//! depend on the number of threads.
+
+use rayon::prelude::*;
+
+use crate::error::{invalid, Result};
+use crate::linf::check_points;
+
+/// Queries per parallel task.
+const QUERY_BLOCK: usize = 256;
+/// Data rows per GEMM block (a QUERY_BLOCK × DATA_BLOCK f32 tile stays in L2).
+const DATA_BLOCK: usize = 2048;
+/// Approximate candidates re-ranked exactly per query.
+const CANDIDATES: usize = 4;
+
+fn to_f32(x: &[f64]) -> Vec<f32> {
+    x.iter().map(|&v| v as f32).collect()
+}
+
+fn sq_dist(a: &[f64], b: &[f64]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum()
+}
+
+/// Insert `(value, index)` into the ascending list `best` of at most `CANDIDATES`.
+#[inline]
+fn push(best: &mut [(f32, u32); CANDIDATES], len: &mut usize, value: f32, index: u32) {
+    if *len == CANDIDATES && value >= best[CANDIDATES - 1].0 {
+        return;
+    }
+    let mut i = if *len < CANDIDATES {
+        *len += 1;
+        *len - 1
+    } else {
+        CANDIDATES - 1
+    };
+    // strict `<`: an equal value found later (higher index) stays behind
+    while i > 0 && value < best[i - 1].0 {
+        best[i] = best[i - 1];
+        i -= 1;
+    }
+    best[i] = (value, index);
+}
+
+/// Euclidean nearest row of `data` (m × d, row-major) for every row of `query` (n × d).
+///
+/// Returns `(index, distance)`, ties to the lowest index. `threads: None` runs
+/// in rayon's global pool, `Some(t)` in a pool of `t` threads.
+pub fn l2_nearest(
+    query: &[f64],
+    data: &[f64],
+    d: usize,
+    threads: Option<usize>,
+) -> Result<(Vec<i64>, Vec<f64>)> {
+    let n = check_points("query", query, d)?;
+    let m = check_points("data", data, d)?;
+    if m > u32::MAX as usize {
+        return Err(invalid("data", format!("has {m} rows, more than 2^32 - 1")));
+    }
+    crate::pool::run_in_pool(threads, || {
+        let q32 = to_f32(query);
+        let x32 = to_f32(data);
+        let norms: Vec<f32> = x32
+            .par_chunks(d)
+            .map(|r| r.iter().map(|v| v * v).sum())
+            .collect();
+        let mut index = vec![0i64; n];
+        let mut dist = vec![0f64; n];
+        index
+            .par_chunks_mut(QUERY_BLOCK)
+            .zip(dist.par_chunks_mut(QUERY_BLOCK))
+            .enumerate()
+            .for_each(|(b, (idx_out, dist_out))| {
+                let q0 = b * QUERY_BLOCK;
+                let nq = idx_out.len();
+                let qb = &q32[q0 * d..(q0 + nq) * d];
+                let mut tile = vec![0f32; nq * DATA_BLOCK];
+                let mut best = vec![[(f32::INFINITY, 0u32); CANDIDATES]; nq];
+                let mut lens = vec![0usize; nq];
+                for x0 in (0..m).step_by(DATA_BLOCK) {
+                    let nx = DATA_BLOCK.min(m - x0);
+                    // SAFETY: qb is nq × d row-major, the data block nx × d row-major read
+                    // as its transpose (d × nx: row stride 1, column stride d), tile nq × nx
+                    // with row stride nx; all in bounds by construction.
+                    unsafe {
+                        matrixmultiply::sgemm(
+                            nq,
+                            d,
+                            nx,
+                            -2.0,
+                            qb.as_ptr(),
+                            d as isize,
+                            1,
+                            x32[x0 * d..].as_ptr(),
+                            1,
+                            d as isize,
+                            0.0,
+                            tile.as_mut_ptr(),
+                            nx as isize,
+                            1,
+                        );
+                    }
+                    let nb = &norms[x0..x0 + nx];
+                    for r in 0..nq {
+                        let row = &tile[r * nx..(r + 1) * nx];
+                        let (bst, len) = (&mut best[r], &mut lens[r]);
+                        for (j, (&g, &s)) in row.iter().zip(nb).enumerate() {
+                            let v = g + s;
+                            if *len < CANDIDATES || v < bst[CANDIDATES - 1].0 {
+                                push(bst, len, v, (x0 + j) as u32);
+                            }
+                        }
+                    }
+                }
+                // exact re-ranking of the candidates in double precision
+                for r in 0..nq {
+                    let qr = &query[(q0 + r) * d..(q0 + r + 1) * d];
+                    let mut bi = usize::MAX;
+                    let mut bd = f64::INFINITY;
+                    for &(_, j) in &best[r][..lens[r]] {
+                        let j = j as usize;
+                        let dd = sq_dist(qr, &data[j * d..(j + 1) * d]);
+                        if dd < bd || (dd == bd && j < bi) {
+                            bd = dd;
+                            bi = j;
+                        }
+                    }
+                    idx_out[r] = bi as i64;
+                    dist_out[r] = bd.sqrt();
+                }
+            });
+        Ok((index, dist))
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn brute(q: &[f64], x: &[f64], d: usize) -> Vec<(i64, f64)> {
+        q.chunks(d)
+            .map(|qr| {
+                let mut best = (0i64, f64::INFINITY);
+                for (j, xr) in x.chunks(d).enumerate() {
+                    let dd = sq_dist(qr, xr);
+                    if dd < best.1 {
+                        best = (j as i64, dd);
+                    }
+                }
+                (best.0, best.1.sqrt())
+            })
+            .collect()
+    }
+
+    fn lcg(seed: u64, len: usize) -> Vec<f64> {
+        let mut s = seed;
+        (0..len)
+            .map(|_| {
+                s = s
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                ((s >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0
+            })
+            .collect()
+    }
+
+    #[test]
+    fn matches_brute_force_at_several_dimensions() {
+        for &d in &[1usize, 3, 20, 37, 100] {
+            let (n, m) = (150, 1300);
+            let q = lcg(d as u64, n * d);
+            let x = lcg(1000 + d as u64, m * d);
+            let (idx, dist) = l2_nearest(&q, &x, d, Some(2)).unwrap();
+            for (r, (bi, bd)) in brute(&q, &x, d).into_iter().enumerate() {
+                assert_eq!(idx[r], bi, "d={d} row {r}");
+                assert!((dist[r] - bd).abs() <= 1e-12 * bd.max(1.0));
+            }
+        }
+    }
+
+    #[test]
+    fn ties_go_to_the_lowest_index_and_threads_do_not_matter() {
+        let d = 4;
+        let mut x = lcg(7, 3000 * d);
+        // rows 100, 2000 and 2999 are copies of row 5: exact ties
+        let r5 = x[5 * d..6 * d].to_vec();
+        for j in [100usize, 2000, 2999] {
+            x[j * d..(j + 1) * d].copy_from_slice(&r5);
+        }
+        let q = r5.iter().map(|v| v + 1e-3).collect::<Vec<_>>();
+        let (idx, _) = l2_nearest(&q, &x, d, Some(1)).unwrap();
+        assert_eq!(idx, vec![5]);
+        let q = lcg(9, 500 * d);
+        assert_eq!(
+            l2_nearest(&q, &x, d, Some(1)).unwrap(),
+            l2_nearest(&q, &x, d, Some(3)).unwrap()
+        );
+    }
+
+    #[test]
+    fn bad_input_is_an_error() {
+        assert!(l2_nearest(&[1.0, 2.0], &[1.0, 2.0, 3.0], 2, None).is_err());
+        assert!(l2_nearest(&[], &[1.0, 2.0], 2, None).is_err());
+        assert!(l2_nearest(&[f64::NAN, 0.0], &[1.0, 2.0], 2, None).is_err());
+    }
+}
