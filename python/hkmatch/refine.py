@@ -46,6 +46,7 @@ from .shape import InputError, Shape
 
 __all__ = ["refine_map"]
 
+
 def _int_arg(value: Any, name: str, lo: int) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
         raise InputError(f"`{name}` must be an integer, got {type(value).__name__}")
