@@ -304,7 +304,12 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--k", type=int, default=100, help="eigenpairs per shape (default 100)")
     p.add_argument("--times", type=int, default=16, help="number of time samples T (default 16)")
-    p.add_argument("--threads", type=int, default=None, help="threads (default: all cores)")
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="threads of the Rust core and of BLAS/LAPACK together (default: all cores)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 

@@ -11,6 +11,7 @@ import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
 from . import fmap
+from ._threads import bounded as _bounded_threads
 from .features import features
 from .heat import _check_ids, _check_times, default_times
 from .landmarks import biharmonic_distances, landmark_sets
@@ -383,6 +384,7 @@ def _residuals(
 
 
 # ---------------------------------------------------------------------------------
+@_bounded_threads  # threads= bounds BLAS/LAPACK as well as the Rust core
 def match(
     source: Any,
     target: Any,
@@ -467,7 +469,8 @@ def match(
     hks : bool
         Append the HKS block in the propagation.
     threads : int, optional
-        Threads of the Rust core (default: all cores). Results do not depend on it.
+        Threads of the Rust core and of BLAS/LAPACK together (default: all cores).
+        Results do not depend on it.
     seed : int
         Seed of the search sample.
     n_sample, n_pool, max_features : int

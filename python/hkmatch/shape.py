@@ -606,8 +606,9 @@ class Shape:
             ``HKMATCH_EIGENSOLVER`` environment variable, then ``"auto"``.
             Spectra of different solvers are cached apart and never mixed.
         threads : int, optional
-            Bound on the BLAS/LAPACK threads of the computation (default: the BLAS
-            library's own setting).
+            Thread budget (validated; the eigensolve runs its BLAS/LAPACK calls on
+            one thread whatever the budget, so that it neither oversubscribes a
+            loaded machine nor depends on the thread count).
 
         Returns
         -------
@@ -630,9 +631,16 @@ class Shape:
         path = Path(directory) / name if directory else None
         cached = _read_cache(path, self) if path is not None else None
         if cached is None:
+            from threadpoolctl import threadpool_limits
+
             from . import _threads
 
-            with _threads.limit(threads):
+            # one BLAS thread whatever the budget: the eigensolves are dominated by
+            # sparse solves, multithreaded BLAS spins against other processes (5x
+            # slower with a second busy process on 2 cores) and its reductions would
+            # make the spectrum depend on the thread count
+            _threads.check(threads)
+            with threadpool_limits(limits=1, user_api="blas"):
                 spec = self._compute_spectrum(k, solver)
             if path is not None:
                 _write_cache(path, spec)
