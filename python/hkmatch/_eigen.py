@@ -46,6 +46,9 @@ __all__ = ["FastSpectrum", "NotConverged", "fast_eigensolve", "heat_kernel_devia
 #: a level with at most this many unknowns (or ``_COARSE_PER_PAIR · p``) is solved densely
 _COARSE_MIN = 600
 _COARSE_PER_PAIR = 2
+#: ... but a coarsest level below this many unknowns is not made (too little to start from;
+#: the next level pads its start with random vectors when it has fewer than p)
+_COARSE_SMALLEST = 20
 #: Kato–Temple estimate of the relative eigenvalue error each returned pair must reach
 _TOL = 2e-4
 #: plain relative residual bound (guards the estimate of the spectral gap)
@@ -69,6 +72,10 @@ _N_RANDOM = 8
 
 #: HKMATCH_EIGEN_DEBUG=1 prints the residual test of every step (for tuning)
 _DEBUG = bool(os.environ.get("HKMATCH_EIGEN_DEBUG"))
+
+
+#: the last successful result (benchmarks read its levels and steps)
+last_result: FastSpectrum | None = None
 
 
 class NotConverged(RuntimeError):
@@ -217,7 +224,7 @@ def fast_eigensolve(
     while levels[-1][0].shape[0] > limit:
         Ll, Ml = levels[-1]
         P = _prolongator(Ll, np.asarray(Ml.sum(axis=1)).ravel())
-        if P.shape[1] >= 0.7 * Ll.shape[0] or P.shape[1] < 2 * p:
+        if P.shape[1] >= 0.7 * Ll.shape[0] or P.shape[1] < _COARSE_SMALLEST:
             break  # aggregation stalls (many tiny components), or too few unknowns left
         prolong.append(P)
         levels.append((sp.csr_matrix(P.T @ Ll @ P), sp.csr_matrix(P.T @ Ml @ P)))
@@ -283,13 +290,15 @@ def fast_eigensolve(
                 break
             continue
         if finest:
-            return FastSpectrum(
+            global last_result
+            last_result = FastSpectrum(
                 theta[:k].copy(),
                 np.ascontiguousarray(X[:, :k]),
                 est,
                 steps,
                 tuple(lv[0].shape[0] for lv in levels),
             )
+            return last_result
     raise NotConverged(
         f"after {steps} Rayleigh-Ritz steps the estimated eigenvalue error is {est:.2g} "
         f"(tolerance {tol:g})"
