@@ -8,7 +8,12 @@ nothing else; a sampler thread in the child reads VmRSS every 50 ms so the peak
 can be attributed to a stage.
 
     python benchmarks/bench_large.py [--n 500000] [--k 100] [--seed 0] [--threads N]
-                                     [--budget-gib 8] [--eval 2000] [--cache-dir DIR]
+                                     [--budget-gib 8] [--budget-s 120] [--eval 2000]
+                                     [--solver auto|fast|exact] [--cache-dir DIR]
+
+Targets (issue 7): the 500k pair end to end within 120 s and 8 GiB peak RSS; the
+table says whether each was met. ``--solver`` picks the eigensolver of both shapes
+(default "auto": the fast multilevel solver at this size).
 
 No disk cache by default: both spectra are computed in the run (that is what is
 measured). With --cache-dir DIR (use /tmp) a first run computes and writes them
@@ -88,8 +93,13 @@ def child(args: argparse.Namespace) -> None:
         t0 = time.perf_counter()
         pair = hkmatch.datasets.articulated_pair(n_vertices=args.n, seed=args.seed)
         cache = args.cache_dir or None
-        src = hkmatch.Shape(pair.source_V, pair.source_F, name="source", cache_dir=cache)
-        tgt = hkmatch.Shape(pair.target_V, pair.target_F, name="target", cache_dir=cache)
+        solver = getattr(args, "solver", None) or None
+        src = hkmatch.Shape(
+            pair.source_V, pair.source_F, name="source", cache_dir=cache, eigensolver=solver
+        )
+        tgt = hkmatch.Shape(
+            pair.target_V, pair.target_F, name="target", cache_dir=cache, eigensolver=solver
+        )
         t_data = time.perf_counter() - t0
         out["n_source"], out["n_target"] = src.n_vertices, tgt.n_vertices
         out["n_faces"] = src.n_faces
@@ -136,6 +146,8 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--budget-gib", type=float, default=8.0)
+    ap.add_argument("--budget-s", type=float, default=120.0, help="target seconds of match()")
+    ap.add_argument("--solver", default="auto", choices=["auto", "fast", "exact"])
     ap.add_argument("--eval", type=int, default=2000, help="random vertices for the geodesic error")
     ap.add_argument(
         "--cache-dir",
@@ -164,6 +176,8 @@ def main() -> None:
         str(args.seed),
         "--eval",
         str(args.eval),
+        "--solver",
+        args.solver,
     ]
     if args.threads is not None:
         cmd += ["--threads", str(args.threads)]
@@ -189,7 +203,8 @@ def main() -> None:
         f"built in {r['dataset_s']:.1f}s (not in the stage times)"
     )
     print(
-        f"run     : hkmatch.match(source, target, k={args.k}, progress=True"
+        f"run     : eigensolver={args.solver!r}; "
+        f"hkmatch.match(source, target, k={args.k}, progress=True"
         f"{'' if args.threads is None else f', threads={args.threads}'}) in a child process, "
         + (f"spectrum cache {args.cache_dir}" if args.cache_dir else "no spectrum cache")
     )
@@ -200,7 +215,8 @@ def main() -> None:
         print(f"| {name} | {s['s']:.2f} | {s['peak_rss'] / GIB:.2f} |")
     untimed = r["total_s"] - sum(s["s"] for s in r["stages"].values())
     print(f"| (outside the stages: orientation set-up, bookkeeping) | {untimed:.2f} | |")
-    print(f"| **total (match)** | **{r['total_s']:.2f}** | |")
+    in_time = "within" if r["total_s"] <= args.budget_s else "OVER"
+    print(f"| **total (match)** | **{r['total_s']:.2f}** ({in_time} {args.budget_s:g} s) | |")
     print()
     peak = r["maxrss"] / GIB
     ok = "within" if peak <= args.budget_gib else "OVER"
