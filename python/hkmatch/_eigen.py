@@ -145,7 +145,7 @@ def _filter(
     fac, M: sp.spmatrix, X: np.ndarray, cut: float, sigma: float, degree: int
 ) -> np.ndarray:  # type: ignore[no-untyped-def]
     """Chebyshev filter ``T_d`` of ``(L − σM)⁻¹M`` damping its spectrum in [0, 1/(cut − σ)]."""
-    e = c = 0.5 / (cut - sigma)  # half-width and centre of the damped interval
+    c = 0.5 / (cut - sigma)  # centre and half-width of the damped interval
 
     def op(Y: np.ndarray) -> np.ndarray:
         B = np.ascontiguousarray(M @ Y)
@@ -153,10 +153,20 @@ def _filter(
         fac.solve(B, out)
         return out
 
-    Y0, Y1 = X, (op(X) - c * X) / e
+    # e = c: T_1(x) = x / c - 1, T_{j+1} = 2 (x / c - 1) T_j - T_{j-1}; in place (n x p
+    # arrays are the memory of the solve: 600 MiB each at 500k vertices, k = 100)
+    Y0, Y1 = X, op(X)
+    Y1 *= 1.0 / c
+    Y1 -= X
     for _ in range(degree - 1):
-        Y0, Y1 = Y1, 2.0 * (op(Y1) - c * Y1) / e - Y0
-    return Y1 / np.linalg.norm(Y1, axis=0)
+        Z = op(Y1)
+        Z *= 2.0 / c
+        Z -= Y1
+        Z -= Y1
+        Z -= Y0
+        Y0, Y1 = Y1, Z
+    Y1 /= np.linalg.norm(Y1, axis=0)
+    return Y1
 
 
 def _error_estimate(
