@@ -106,6 +106,27 @@ fn array<'py, T: numpy::Element>(
         .map_err(|e| PyValueError::new_err(format!("`{name}` cannot be read: {e}")))
 }
 
+/// `query (n, d)` and `data (m, d)` float64 point sets with the same `d`, else `ValueError`.
+fn query_and_data<'py>(
+    query: &Bound<'py, PyAny>,
+    data: &Bound<'py, PyAny>,
+) -> PyResult<(
+    PyReadonlyArrayDyn<'py, f64>,
+    PyReadonlyArrayDyn<'py, f64>,
+    usize,
+)> {
+    let q = array::<f64>(query, "query", 2, "(n, d)")?;
+    let x = array::<f64>(data, "data", 2, "(m, d)")?;
+    let d = q.shape()[1];
+    if x.shape()[1] != d {
+        return Err(PyValueError::new_err(format!(
+            "`data` must have as many columns as `query` ({d}), got shape {}",
+            shape_str(x.shape())
+        )));
+    }
+    Ok((q, x, d))
+}
+
 fn opt_array<'py, T: numpy::Element>(
     obj: Option<&Bound<'py, PyAny>>,
     name: &str,
@@ -161,16 +182,8 @@ fn linf_nearest<'py>(
     threads: Option<i64>,
 ) -> PyResult<IndexAndDistance<'py>> {
     let threads = core::check_threads(threads).py()?;
-    let q = array::<f64>(query, "query", 2, "(n, d)")?;
-    let x = array::<f64>(data, "data", 2, "(m, d)")?;
+    let (q, x, d) = query_and_data(query, data)?;
     let w = opt_array::<f64>(weights, "weights", 1, "(d,)")?;
-    let d = q.shape()[1];
-    if x.shape()[1] != d {
-        return Err(PyValueError::new_err(format!(
-            "`data` must have as many columns as `query` ({d}), got shape {}",
-            shape_str(x.shape())
-        )));
-    }
     let (qs, xs, ws) = (slice(&q), slice(&x), w.as_ref().map(slice));
     let (idx, dist) = py
         .detach(|| core::linf_nearest(qs, xs, d, ws, threads))
@@ -205,15 +218,7 @@ fn l2_nearest<'py>(
     threads: Option<i64>,
 ) -> PyResult<IndexAndDistance<'py>> {
     let threads = core::check_threads(threads).py()?;
-    let q = array::<f64>(query, "query", 2, "(n, d)")?;
-    let x = array::<f64>(data, "data", 2, "(m, d)")?;
-    let d = q.shape()[1];
-    if x.shape()[1] != d {
-        return Err(PyValueError::new_err(format!(
-            "`data` must have as many columns as `query` ({d}), got shape {}",
-            shape_str(x.shape())
-        )));
-    }
+    let (q, x, d) = query_and_data(query, data)?;
     let (qs, xs) = (slice(&q), slice(&x));
     let (idx, dist) = py.detach(|| core::l2_nearest(qs, xs, d, threads)).py()?;
     Ok((PyArray1::from_vec(py, idx), PyArray1::from_vec(py, dist)))
