@@ -46,7 +46,10 @@ __all__ = ["FastSpectrum", "NotConverged", "fast_eigensolve", "heat_kernel_devia
 #: a level with at most this many unknowns (or ``_COARSE_PER_PAIR · p``) is solved densely
 _COARSE_MIN = 600
 _COARSE_PER_PAIR = 2
-#: ... but a coarsest level below this many unknowns is not made (too little to start from;
+#: a level below 2p unknowns is made only when the level above has more than this many
+#: (its dense solve would dominate)
+_DENSE_MAX = 1200
+#: ... and a coarsest level below this many unknowns is not made (too little to start from;
 #: the next level pads its start with random vectors when it has fewer than p)
 _COARSE_SMALLEST = 20
 #: Kato–Temple estimate of the relative eigenvalue error each returned pair must reach
@@ -236,6 +239,8 @@ def fast_eigensolve(
         P = _prolongator(Ll, np.asarray(Ml.sum(axis=1)).ravel())
         if P.shape[1] >= 0.7 * Ll.shape[0] or P.shape[1] < _COARSE_SMALLEST:
             break  # aggregation stalls (many tiny components), or too few unknowns left
+        if P.shape[1] < 2 * p and Ll.shape[0] <= _DENSE_MAX:
+            break  # a level this small is a poor start; this one is still cheap to solve
         prolong.append(P)
         levels.append((sp.csr_matrix(P.T @ Ll @ P), sp.csr_matrix(P.T @ Ml @ P)))
     Lc, Mc = levels[-1]
