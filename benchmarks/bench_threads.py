@@ -10,8 +10,9 @@ case) on a fresh Shape each time, median of ``--repeat`` runs, in one run:
   (``threadpool_limits(2)``) next to the busy process.
 
 Target (issue 7): next to a busy process a spectrum is no slower than 1.3x its
-single-thread time. On a machine that other jobs already load, "alone" is not
-quiet; the ratios are what the run measures.
+single-thread time (the last column: the same neighbour, ``threads=1``). On a
+machine that other jobs already load, "alone" is not quiet: a busy neighbour then
+also halves the CPU share of every case, which the middle column shows.
 
     python benchmarks/bench_threads.py [--n 5000] [--k 100] [--repeat 3] [--solver exact]
 """
@@ -78,7 +79,7 @@ def main() -> None:
     finally:
         busy.kill()
         busy.wait()
-    base = rows[0][1]
+    base, busy1 = rows[0][1], rows[1][1]
     print(f"machine : {cpu_model()}, {len(os.sched_getaffinity(0))} cores (shared with other jobs)")
     print(
         f"versions: python {platform.python_version()}, numpy {np.__version__}, "
@@ -88,10 +89,11 @@ def main() -> None:
     shape = f"articulated_pair({args.n}).source, spectrum({args.k}, solver={args.solver!r})"
     print(f"shape   : {shape}")
     print()
-    print("| case | median s | / alone, threads=1 |")
-    print("|---|---:|---:|")
+    print("| case | median s | / alone, threads=1 | / busy neighbour, threads=1 |")
+    print("|---|---:|---:|---:|")
     for name, t in rows:
-        print(f"| {name} | {t:.2f} | {t / base:.2f}x |")
+        rel = f"{t / busy1:.2f}x" if name.startswith("busy") else ""
+        print(f"| {name} | {t:.2f} | {t / base:.2f}x | {rel} |")
 
 
 if __name__ == "__main__":
