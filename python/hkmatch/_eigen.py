@@ -286,7 +286,9 @@ def fast_eigensolve(
                 steps += 1
             if theta.shape[0] < k:
                 continue
-            lam1 = float(theta[np.searchsorted(theta, 1e-8 * theta[k - 1], "right")])
+            # the first non-zero Ritz value scales the test of the zero eigenvalues
+            first = min(int(np.searchsorted(theta, 1e-8 * theta[k - 1], "right")), len(theta) - 1)
+            lam1 = max(float(theta[first]), 1e-300)
             ests, rels = _error_estimate(Ll, lumped, theta[:p], X[:, :p], k, lam1)
             est, rel = float(ests.max()), float(rels.max())
             X, theta = X[:, :p], theta[:p]

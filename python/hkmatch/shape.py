@@ -789,9 +789,10 @@ def _eigensolve(
         try:
             res = fast_eigensolve(L, M.diagonal(), k)
             return res.evals, res.evecs
-        except NotConverged as exc:
+        except (NotConverged, ImportError) as exc:
+            why = "did not reach its tolerance" if isinstance(exc, NotConverged) else "is missing"
             warnings.warn(
-                f"{label}: the fast eigensolver did not reach its tolerance ({exc}); "
+                f"{label}: the fast eigensolver {why} ({exc}); "
                 "falling back to the exact shift-invert solve",
                 ShapeWarning,
                 stacklevel=4,
