@@ -59,7 +59,13 @@ def main() -> None:
     results = {}
     for n in args.n:
         results[n] = run(n, args)
-        print(f"n={n}: {results[n]['total_s']:.1f} s", file=sys.stderr, flush=True)
+        stages_n = ", ".join(f"{k} {v['s']:.2f}" for k, v in results[n]["stages"].items())
+        print(
+            f"n={n}: {results[n]['total_s']:.1f} s ({stages_n}; peak "
+            f"{results[n]['maxrss'] / 2**30:.2f} GiB)",
+            file=sys.stderr,
+            flush=True,
+        )
 
     sizes = sorted(results)
     stages: list[str] = []
