@@ -104,6 +104,8 @@ def main() -> None:
     print(f"| peak RSS GiB | {peaks} | |")
     exact = " | ".join(f"{results[n]['exact']:.3f}" for n in sizes)
     print(f"| fraction exact | {exact} | |")
+    geo = " | ".join(f"{results[n]['geo_mean']:.4f}" for n in sizes)
+    print(f"| mean geodesic error (500 random vertices) | {geo} | |")
 
 
 if __name__ == "__main__":
