@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from ._threads import limit as _limit_threads
 from .choice import OrientationTest, choose
 from .heat import _check_ids, _check_times
 from .propagation import Problem, pointwise, residuals
@@ -122,7 +123,8 @@ class MatchOptions:
     hks : bool
         Append the HKS block in the propagation.
     threads : int, optional
-        Threads of the Rust core (default: all cores).  Results do not depend on it.
+        Threads of the Rust core and of BLAS/LAPACK together, for the whole call
+        (default: all cores).  Results do not depend on it.
     seed : int
         Seed of the search sample.
     n_sample : int
@@ -281,7 +283,8 @@ def match(
        carries over at those vertices, the curvature smoothed by one implicit
        heat step at time ``2 / λ_k`` (the scale of a foot or a face, just below
        what the spectrum resolves).  Among the orientation-preserving ones
-       (score > 0 and at least 0.8 of the pool's best) the lowest curvature
+       (score > 0 and at least 0.8 of the pool's best, or at least half of it
+       with less than half the curvature error of those) the lowest curvature
        error wins.  Without ``resolve_flips`` there is no orientation term and
        the lowest ``E`` wins.
     7. Propagation (:mod:`hkmatch.propagation`): the winner's vertex map
@@ -318,10 +321,17 @@ def match(
     -------
     Match
     """
-    from ._progress import Progress
-
     t_start = time.perf_counter()
     opt = _options(options, option_values)
+    with _limit_threads(opt.threads):  # BLAS/LAPACK as well as the Rust core
+        return _match(source, target, landmarks, opt, progress, t_start)
+
+
+def _match(
+    source: Any, target: Any, landmarks: Any, opt: MatchOptions, progress: bool, t_start: float
+) -> Match:
+    from ._progress import Progress
+
     auto = landmarks is None
     threads = opt.threads
     prog = Progress((8 if auto else 4) + bool(opt.refine), enabled=progress)
