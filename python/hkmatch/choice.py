@@ -37,6 +37,10 @@ POOL_REFINE_VERTICES = 1000
 #: a solution counts as orientation preserving when its orientation score is at
 #: least this fraction of the best score in the pool
 ORIENTATION_BAR = 0.8
+#: ... or at least this fraction when its curvature error is below CURVATURE_OVERRIDE
+#: times the best of those above the bar
+ORIENTATION_FLOOR = 0.5
+CURVATURE_OVERRIDE = 0.5
 #: relative curvature error below which two solutions count as equally good
 QUALITY_RESOLUTION = 0.05
 #: diffusion time of the compared curvature, in units of 1 / λ_k (see curvature_time)
@@ -254,6 +258,18 @@ def choose(
             for c in evaluated
             if sign * c.orientation > 0 and sign * c.orientation >= ORIENTATION_BAR * top
         ] or evaluated
+        # a clearly better curvature overrides a smaller orientation deficit (a coarse
+        # refinement at small k leaves the right map less clean than a wrong one)
+        floor = QUALITY_RESOLUTION
+        best_cu = min(max(c.curvature_error, floor) for c in agree)
+        agree += [
+            c
+            for c in evaluated
+            if c not in agree
+            and sign * c.orientation >= ORIENTATION_FLOOR * top
+            and sign * c.orientation > 0
+            and max(c.curvature_error, floor) < CURVATURE_OVERRIDE * best_cu
+        ]
         q = _quality(agree)
         e_agree = np.array([energies[c.index] for c in agree])
         order_q = np.lexsort((np.arange(len(agree)), e_agree, q))
