@@ -269,8 +269,10 @@ def test_pictures_of_the_worst_pairs(tmp_path):
     assert got == sorted(f"{r['source']}__{r['target']}.png" for r in worst)
     img = mpimg.imread(str(out / "pairs" / "a2__a0.png"))
     assert img.shape[:2] == (1000 + 26, 1550) and np.ptp(img[..., :3]) > 0.5
-    with np.load(out / "maps" / "a0__a1.npz") as z:
-        assert z["map"].shape == (162,) and z["points"].shape == z["errors"].shape == (64,)
+    # the store of hkmatch batch: the map in maps/, the evaluated points and errors in errors/
+    assert np.load(out / "maps" / "a0__a1.npy").shape == (162,)
+    with np.load(out / "errors" / "a0__a1.npz") as z:
+        assert z["points"].shape == z["errors"].shape == (64,)
     # fewer pictures on a re-run: the surplus one goes
     bench.run_benchmark(d, out, matcher=Matcher(), progress=False, n_samples=64, pictures=1)
     assert [p.name for p in (out / "pairs").iterdir()] == ["a2__a0.png"]

@@ -1,25 +1,35 @@
 """``hkmatch bench``: run a dataset folder through the matcher and score it like the field.
 
+``bench`` is :mod:`hkmatch.batch` over the pairs of a dataset's ``pairs.tsv`` plus
+scoring: the same results store, per-shape cache, engines (``--workers``,
+``--scheduler``) and progress; each pair is scored on the worker that matched it.
+
 Output (in ``OUT_DIR``)
 -----------------------
 ``results.jsonl``
     One JSON object per pair, appended and fsynced one whole line at a time; a re-run
     skips the pairs already there and first drops a trailing partial line left by an
-    interrupted run.
+    interrupted run.  A pair that fails (a bad mesh) gets an ``"status": "error"`` line.
 ``summary.md``
     Per dataset: our mean error, median pair error, fraction of points under 0.25, flip
     rate and median seconds per pair; with a reference TSV, the published methods' mean
     error and fraction under 0.25 over the same pairs beside ours; then every pair.
+``summary.json``
+    The batch summary: pairs, failures, throughput, per-shape stage seconds.
 ``curve.png``
     Cumulative error curves (fraction of points with error <= x, x in 0..0.25).  The
     reference file holds per-pair summaries only, so the published methods appear as
     markers at x = 0.25 (their mean fraction below 0.25), not as curves.
-``maps/<source>__<target>.npz``
-    Per pair: ``map`` (the vertex map), ``points`` (true target vertices of the
-    evaluated points) and ``errors`` (their geodesic errors).
+``maps/<source>__<target>.npy``
+    Per pair: the vertex map.
+``errors/<source>__<target>.npz``
+    Per pair: ``points`` (true target vertices of the evaluated points) and ``errors``
+    (their geodesic errors).
 ``pairs/<source>__<target>.png``
     Pictures of the worst few pairs (highest mean error): the correspondence from two
     sides and the error on the target (see :func:`hkmatch.plot.correspondence`).
+``cache/``
+    Spectra of the meshes (``--cache DIR`` to share them between runs).
 ``options.json``
     The match options and sample count the results were made with; a re-run with other
     options is refused rather than mixed with them.
@@ -29,21 +39,18 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
-import queue
 import sys
-import threading
 import time
 import warnings
-from collections import Counter
 from pathlib import Path
-from typing import IO, Any, Callable
+from typing import Any, Callable
 
 import numpy as np
 
+from . import _store, batch
 from .evaluate import score
-from .groundtruth import REFERENCE_SETS, Benchmark, load_benchmark
+from .groundtruth import REFERENCE_SETS, Benchmark, GroundTruth, load_benchmark
 from .shape import InputError, Shape, ShapeWarning
 
 __all__ = ["CURVE_THRESHOLDS", "add_parser", "load_reference", "run_benchmark", "run_cli"]
@@ -55,176 +62,33 @@ N_PICTURES = 3
 CURVE_THRESHOLDS = np.round(np.linspace(0.0, 0.25, 51), 6)
 #: reference methods drawn and tabulated, in this order (others follow)
 REFERENCE_ORDER = ("BIM", "HKM-1", "HKM-2", "MobiusVoting", "BestConformal", "GMDS")
+_num = _store.num
 
 
-# -- results file -----------------------------------------------------------------------
-def _read_results(path: Path) -> list[dict[str, Any]]:
-    """Read results.jsonl, rewriting it without a trailing partial line if there is one."""
-    if not path.exists():
-        return []
-    data = path.read_bytes()
-    lines = data.split(b"\n")
-    rows: list[dict[str, Any]] = []
-    good = 0  # bytes of complete, valid lines
-    for i, line in enumerate(lines):
-        last = i == len(lines) - 1
-        if not line.strip():
-            if not last:
-                good += len(line) + 1
-            continue
-        try:
-            row = json.loads(line)
-            if not isinstance(row, dict):
-                raise ValueError("not an object")
-        except ValueError:
-            if last or all(not x.strip() for x in lines[i + 1 :]):
-                break  # a line cut short by an interrupted run
-            raise InputError(
-                f"{path}:{i + 1}: not a JSON object; remove the line or the file"
-            ) from None
-        if last:  # valid JSON but no newline: complete it
-            rows.append(row)
-            good += len(line)
-            break
-        rows.append(row)
-        good += len(line) + 1
-    if good != len(data) or (data and not data.endswith(b"\n")):
-        keep = data[:good]
-        if keep and not keep.endswith(b"\n"):
-            keep += b"\n"
-        tmp = path.with_name(path.name + ".tmp")
-        with open(tmp, "wb") as fh:
-            fh.write(keep)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    return rows
+# -- scoring on the worker --------------------------------------------------------------
+class _Scorer:
+    """Ground truth before the match, geodesic errors after it (runs on the worker)."""
 
-
-class _Writer:
-    """Append one whole JSON line per call, flushed and fsynced."""
-
-    def __init__(self, path: Path) -> None:
-        self.fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
-
-    def write(self, row: dict[str, Any]) -> None:
-        line = (json.dumps(row, allow_nan=False, separators=(",", ":")) + "\n").encode()
-        n = os.write(self.fd, line)  # a single write call
-        while n < len(line):  # pragma: no cover - only on a full disk / signal
-            n += os.write(self.fd, line[n:])
-        os.fsync(self.fd)
-
-    def close(self) -> None:
-        os.close(self.fd)
-
-
-def _num(x: Any) -> float | None:
-    try:
-        v = float(x)
-    except (TypeError, ValueError):
-        return None
-    return v if math.isfinite(v) else None
-
-
-def _jsonable(x: Any) -> Any:
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _jsonable(x.tolist()) if x.size <= 64 else f"<array {x.shape}>"
-    if isinstance(x, (bool, np.bool_)):
-        return bool(x)
-    if isinstance(x, (int, np.integer)):
-        return int(x)
-    if isinstance(x, (float, np.floating)):
-        return _num(x)
-    if x is None or isinstance(x, str):
-        return x
-    return str(x)
-
-
-# -- progress ---------------------------------------------------------------------------
-class _PairProgress:
-    """Pairs done / total, running mean error and ETA on stderr."""
-
-    def __init__(self, total: int, done: int, *, enabled: bool, stream: IO[str] | None = None):
-        self.total, self.done, self.start_done = total, done, done
-        self.enabled = enabled
-        self.stream = stream if stream is not None else sys.stderr
-        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
-        self.t0 = time.perf_counter()
-        self.errors: list[float] = []
-
-    def update(self, row: dict[str, Any]) -> None:
-        self.done += 1
-        if row.get("mean") is not None:
-            self.errors.append(float(row["mean"]))
-        if not self.enabled:
-            return
-        width = 24
-        filled = int(width * self.done / max(self.total, 1))
-        bar = "#" * filled + "-" * (width - filled)
-        new = self.done - self.start_done
-        elapsed = time.perf_counter() - self.t0
-        eta = elapsed / new * (self.total - self.done) if new else float("nan")
-        mean = f"{np.mean(self.errors):.3f}" if self.errors else "-"
-        line = (
-            f"[{bar}] {self.done}/{self.total} pairs  mean error {mean}  "
-            f"ETA {_fmt_seconds(eta)}  ({row.get('source')} -> {row.get('target')})"
-        )
-        if self.tty:
-            self.stream.write("\r" + line.ljust(100))
-            if self.done == self.total:
-                self.stream.write("\n")
-        else:
-            self.stream.write(line + "\n")
-        self.stream.flush()
-
-    def close(self) -> None:
-        if self.enabled and self.tty and self.done != self.total:
-            self.stream.write("\n")
-            self.stream.flush()
-
-
-def _fmt_seconds(s: float) -> str:
-    if not math.isfinite(s):
-        return "--"
-    s = int(round(s))
-    if s >= 3600:
-        return f"{s // 3600}h{s % 3600 // 60:02d}m"
-    if s >= 60:
-        return f"{s // 60}m{s % 60:02d}s"
-    return f"{s}s"
-
-
-# -- one pair ---------------------------------------------------------------------------
-class _Shapes:
-    """One Shape per mesh name (its spectrum computed once), freed after its last pair."""
-
-    def __init__(self, bench: Benchmark, pairs: list[tuple[str, str]]) -> None:
+    def __init__(self, bench: Benchmark, out: Path, n_samples: int, threads: Any) -> None:
         self.bench = bench
-        self.uses = Counter(n for p in pairs for n in p)
-        self.shapes: dict[str, Shape] = {}
-        self.locks: dict[str, threading.Lock] = {}
-        self.lock = threading.Lock()
+        self.errors_dir = str(out / "errors")
+        self.n_samples = n_samples
+        self.threads = threads
 
-    def get(self, name: str) -> Shape:
-        with self.lock:
-            lk = self.locks.setdefault(name, threading.Lock())
-        with lk:
-            if name not in self.shapes:
-                with warnings.catch_warnings():
-                    warnings.simplefilter("ignore", ShapeWarning)
-                    self.shapes[name] = Shape.load(self.bench.mesh_path(name))
-            return self.shapes[name]
+    def prepare(self, S: Shape, T: Shape, source: str, target: str) -> GroundTruth:
+        return self.bench.ground_truth(source, target, n_source=S.n_vertices, n_target=T.n_vertices)
 
-    def release(self, *names: str) -> None:
-        with self.lock:
-            for n in names:
-                self.uses[n] -= 1
-                if self.uses[n] <= 0:
-                    self.shapes.pop(n, None)
+    def score(
+        self, S: Shape, T: Shape, m: Any, gt: GroundTruth, source: str, target: str
+    ) -> dict[str, Any]:
+        sc = score(S, T, m.map, gt, n_samples=self.n_samples, threads=self.threads)
+        arrays = {
+            "points": np.asarray(sc.truth, dtype=np.int64),
+            "errors": np.asarray(sc.errors, dtype=np.float64),
+        }
+        stem = _store.pair_stem(source, target)
+        _store.write_array(Path(self.errors_dir) / f"{stem}.npz", arrays)
+        return {**sc.summary(), "curve": [round(float(v), 6) for v in sc.curve(CURVE_THRESHOLDS)]}
 
 
 def _default_matcher() -> Callable[..., Any]:
@@ -238,115 +102,31 @@ def _default_matcher() -> Callable[..., Any]:
     return m  # type: ignore[no-any-return]
 
 
-def _run_pair(
-    bench: Benchmark,
-    shapes: _Shapes,
-    source: str,
-    target: str,
-    matcher: Callable[..., Any],
-    options: dict[str, Any],
-    n_samples: int,
-    maps_dir: Path | None = None,
-) -> dict[str, Any]:
-    t0 = time.perf_counter()
-    S, T = shapes.get(source), shapes.get(target)
-    t_load = time.perf_counter() - t0
-    gt = bench.ground_truth(source, target, n_source=S.n_vertices, n_target=T.n_vertices)
-    t1 = time.perf_counter()
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", ShapeWarning)
-        m = matcher(S, T, **options)
-    t2 = time.perf_counter()
-    sc = score(S, T, m.map, gt, n_samples=n_samples, threads=options.get("threads"))
-    if maps_dir is not None:
-        _save_pair(maps_dir / f"{_pair_stem(source, target)}.npz", m.map, sc.truth, sc.errors)
-    t3 = time.perf_counter()
-    timings = {str(k): float(v) for k, v in dict(getattr(m, "timings", {}) or {}).items()}
-    timings.update({"load": t_load, "match": t2 - t1, "evaluate": t3 - t2})
-    lm = np.asarray(getattr(m, "landmarks", np.zeros((0, 2))), dtype=np.int64).reshape(-1, 2)
-    row: dict[str, Any] = {
-        "dataset": bench.name,
-        "source": source,
-        "target": target,
-        **sc.summary(),
-        "landmarks": lm.tolist(),
-        "energy": _num(getattr(m, "energy", None)),
-        "runner_up_ratio": _num(getattr(m, "runner_up_ratio", None)),
-        "orientation": _num(getattr(m, "orientation", None)),
-        "timings": timings,
-        "seconds": t3 - t0,
-        "curve": [round(float(v), 6) for v in sc.curve(CURVE_THRESHOLDS)],
-        "params": _jsonable(dict(getattr(m, "params", {}) or {})),
-    }
-    return row
+def _legacy_options(rows: list[dict[str, Any]], rec: dict[str, Any]) -> str | None:
+    """A folder from before options.json: what its rows recorded that differs."""
+    for r in rows:
+        params = r.get("params") or {}
+        diff = [k for k, v in rec["match_options"].items() if k in params and params[k] != v]
+        if diff or (r.get("n_points") or 0) > rec["n_samples"]:
+            was = ", ".join(f"{k}={json.dumps(params[k])}" for k in diff)
+            return was or f"{r.get('n_points')} evaluation points per pair"
+    return None
 
 
-def _pair_stem(source: str, target: str) -> str:
-    return f"{source}__{target}".replace(os.sep, "_")
+def _ok(r: dict[str, Any]) -> bool:
+    return r.get("status", "ok") == "ok"
 
 
-def _save_pair(path: Path, mapping: Any, points: Any, errors: Any) -> None:
-    tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez_compressed(
-        tmp,
-        map=np.asarray(mapping, dtype=np.int64),
-        points=np.asarray(points, dtype=np.int64),
-        errors=np.asarray(errors, dtype=np.float64),
-    )
-    os.replace(tmp, path)
+class _MeanError:
+    """The running mean error shown on the progress line."""
 
+    def __init__(self) -> None:
+        self.errors: list[float] = []
 
-# -- options of a results folder --------------------------------------------------------
-def _options_record(options: dict[str, Any], n_samples: int) -> dict[str, Any]:
-    return {"match_options": _jsonable(options), "n_samples": int(n_samples)}
-
-
-def _fmt_options(rec: dict[str, Any]) -> str:
-    items = [f"{k}={json.dumps(v)}" for k, v in sorted(rec["match_options"].items())]
-    items.append(f"samples={rec['n_samples']}")
-    return ", ".join(items) if items else "defaults"
-
-
-def _check_options(out: Path, rows: list[dict[str, Any]], rec: dict[str, Any]) -> None:
-    """Refuse to add results made with other options to a folder's earlier ones."""
-    path = out / "options.json"
-    if not rows:
-        return
-    if path.exists():
-        try:
-            old = json.loads(path.read_text())
-        except ValueError:
-            raise InputError(
-                f"{path}: is not valid JSON; remove it or use another OUT_DIR"
-            ) from None
-        if not isinstance(old, dict) or "match_options" not in old:
-            raise InputError(f"{path}: not an hkmatch options record; use another OUT_DIR")
-        old.setdefault("n_samples", 1024)
-        same = json.dumps(old, sort_keys=True) == json.dumps(rec, sort_keys=True)
-    else:  # results from before options.json: compare what the rows recorded
-        for r in rows:
-            params = r.get("params") or {}
-            diff = [k for k, v in rec["match_options"].items() if k in params and params[k] != v]
-            if diff or (r.get("n_points") or 0) > rec["n_samples"]:
-                was = ", ".join(f"{k}={json.dumps(params[k])}" for k in diff)
-                was = was or f"{r.get('n_points')} evaluation points per pair"
-                raise InputError(
-                    f"{out}: holds results made with other options ({was}; now "
-                    f"{_fmt_options(rec)}): use another OUT_DIR or delete "
-                    f"{out / 'results.jsonl'}"
-                )
-        return
-    if not same:
-        raise InputError(
-            f"{out}: holds results made with other options ({_fmt_options(old)}; now "
-            f"{_fmt_options(rec)}): use another OUT_DIR or delete {out / 'results.jsonl'}"
-        )
-
-
-def _write_options(out: Path, rec: dict[str, Any]) -> None:
-    tmp = out / "options.json.tmp"
-    tmp.write_text(json.dumps(rec, indent=2, sort_keys=True) + "\n")
-    os.replace(tmp, out / "options.json")
+    def __call__(self, row: dict[str, Any]) -> str:
+        if row.get("mean") is not None:
+            self.errors.append(float(row["mean"]))
+        return f"mean error {np.mean(self.errors):.3f}" if self.errors else "mean error -"
 
 
 # -- the runner -------------------------------------------------------------------------
@@ -362,6 +142,10 @@ def run_benchmark(
     n_samples: int = 1024,
     matcher: Callable[..., Any] | None = None,
     pictures: int = N_PICTURES,
+    workers: int | None = None,
+    scheduler: str | None = None,
+    client: Any = None,
+    cache: str | os.PathLike[str] | None = None,
 ) -> list[dict[str, Any]]:
     """Match and score every pair of a dataset folder, resumably.
 
@@ -370,17 +154,18 @@ def run_benchmark(
     dataset_dir : path
         A folder with ``pairs.tsv`` (see :mod:`hkmatch.groundtruth`).
     out_dir : path
-        Receives ``results.jsonl``, ``summary.md``, ``curve.png``, ``options.json``,
-        ``maps/`` and ``pairs/`` (pictures of the worst pairs); pairs already in
-        ``results.jsonl`` are not run again (with the same options only).
+        Receives ``results.jsonl``, ``summary.md``, ``summary.json``, ``curve.png``,
+        ``options.json``, ``maps/``, ``errors/``, ``cache/`` and ``pairs/`` (pictures of
+        the worst pairs); pairs already in ``results.jsonl`` are not run again (with the
+        same options only); pairs that failed are tried again.
     limit : int, optional
         Only the first ``limit`` pairs of ``pairs.tsv``.
     reference : path, optional
         A TSV of published per-pair results (``set, source, target, method,
         mean_error, frac_below_0.25``) to put beside ours.
     jobs : int
-        Pairs matched concurrently (threads sharing one Shape per mesh; the Rust core
-        is already parallel, so 1 is usually best).
+        In this process (``workers=1``): pairs matched concurrently by threads sharing
+        one Shape per mesh (the Rust core is already parallel, so 1 is usually best).
     match_options : dict, optional
         Keyword options of :func:`hkmatch.match` (library defaults otherwise).
     progress : bool
@@ -392,11 +177,15 @@ def run_benchmark(
     pictures : int
         Draw ``pairs/<source>__<target>.png`` for this many pairs with the highest mean
         error (0: none).
+    workers, scheduler, client, cache
+        The engine and the per-shape cache, as in :func:`hkmatch.batch.run`; by
+        default one process (``workers=1``).
 
     Returns
     -------
     list of dict
-        The result rows of the selected pairs (earlier runs' included), in pair order.
+        The result rows of the selected pairs (earlier runs' included), in pair order;
+        a failed pair's row has ``"status": "error"`` and its ``error``.
 
     Raises
     ------
@@ -414,63 +203,85 @@ def run_benchmark(
     if isinstance(pictures, bool) or not isinstance(pictures, int) or pictures < 0:
         raise InputError(f"`pictures` must be a non-negative integer, got {pictures!r}")
     pairs = bench.pairs[:limit] if limit else list(bench.pairs)
-    for name in {n for p in pairs for n in p}:  # fail before any work on a missing mesh
-        bench.mesh_path(name)
+    # fail before any work on a missing mesh
+    meshes = {n: bench.mesh_path(n) for n in dict.fromkeys(n for p in pairs for n in p)}
     ref_rows = load_reference(reference) if reference is not None else None
     options = dict(match_options or {})
     matcher = matcher or _default_matcher()
+    from .matching import match
+
+    if matcher is match:
+        matcher = None  # the library's match: per-shape stage and the cache
+    if workers is None and scheduler is None and client is None:
+        workers = 1
 
     out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise InputError(f"{out}: exists and is not a directory")
-    out.mkdir(parents=True, exist_ok=True)
-    results_path = out / "results.jsonl"
-    rows = _read_results(results_path)
-    rec = _options_record(options, n_samples)
-    _check_options(out, rows, rec)
-    _write_options(out, rec)
-    maps_dir = out / "maps"
-    maps_dir.mkdir(exist_ok=True)
-    done = {(r.get("dataset"), r.get("source"), r.get("target")) for r in rows}
-    todo = [p for p in pairs if (bench.name, p[0], p[1]) not in done]
-
-    prog = _PairProgress(len(pairs), len(pairs) - len(todo), enabled=progress)
-    shapes = _Shapes(bench, todo)
-    writer = _Writer(results_path)
+    rec = {
+        "match_options": batch.identity_options(options, check=matcher is None),
+        "n_samples": int(n_samples),
+    }
+    driver = batch._Driver(
+        out,
+        meshes,
+        pairs,
+        options,
+        cache=Path(cache) if cache is not None else None,
+        engine=lambda: batch._engine(client, scheduler, workers, jobs),
+        identity=rec,
+        labels={"n_samples": "samples"},
+        legacy=_legacy_options,
+        extra={"dataset": bench.name},
+        same_run=lambda r: r.get("dataset") == bench.name,
+        matcher=matcher,
+        scorer=_Scorer(bench, out, n_samples, options.get("threads")),
+        shape_stage=matcher is None,
+        progress=progress,
+        progress_extra=_MeanError(),
+    )
+    (out / "errors").mkdir(exist_ok=True)
+    _store.clean_temporaries(out / "errors")
     try:
-        if jobs == 1 or len(todo) <= 1:
-            for s, t in todo:
-                row = _run_pair(bench, shapes, s, t, matcher, options, n_samples, maps_dir)
-                shapes.release(s, t)
-                writer.write(row)
-                rows.append(row)
-                prog.update(row)
-        else:
-            _run_threads(
-                bench, shapes, todo, matcher, options, n_samples, jobs, writer, rows, prog, maps_dir
-            )
+        driver.run(lambda r: None)
     finally:
-        writer.close()
-        prog.close()
+        rows = [r for r in _store.read_results(out / "results.jsonl") if _ok(r)]
         _write_reports(out, rows, ref_rows)
-    by_key = {(r.get("dataset"), r.get("source"), r.get("target")): r for r in rows}
-    selected = [by_key[(bench.name, s, t)] for s, t in pairs if (bench.name, s, t) in by_key]
-    _write_pictures(out, bench, selected, pictures)
+    latest = {}
+    for r in _store.read_results(out / "results.jsonl"):
+        if r.get("dataset") == bench.name:
+            latest[(r.get("source"), r.get("target"))] = r
+    selected = [latest[p] for p in pairs if p in latest]
+    _write_pictures(out, bench, [r for r in selected if _ok(r)], pictures)
     return selected
+
+
+def _pair_arrays(out: Path, stem: str) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """Map, evaluated points and errors of a pair (also the older ``maps/*.npz`` form)."""
+    m, e, old = out / "maps" / f"{stem}.npy", out / "errors" / f"{stem}.npz", out / "maps"
+    if m.is_file() and e.is_file():
+        with np.load(e) as z:
+            return np.load(m), z["points"], z["errors"]
+    if (old / f"{stem}.npz").is_file():
+        with np.load(old / f"{stem}.npz") as z:
+            return z["map"], z["points"], z["errors"]
+    return None
 
 
 def _write_pictures(out: Path, bench: Benchmark, rows: list[dict[str, Any]], n: int) -> None:
     """Draw the ``n`` pairs with the highest mean error into ``out/pairs``."""
+    stem = _store.pair_stem
     have = [
         r
         for r in rows
         if r.get("mean") is not None
-        and (out / "maps" / f"{_pair_stem(r['source'], r['target'])}.npz").is_file()
+        and (
+            (out / "errors" / f"{stem(r['source'], r['target'])}.npz").is_file()
+            or (out / "maps" / f"{stem(r['source'], r['target'])}.npz").is_file()
+        )
     ]
     worst = sorted(have, key=lambda r: -float(r["mean"]))[:n]
     pdir = out / "pairs"
-    keep = {f"{_pair_stem(r['source'], r['target'])}.png" for r in worst}
-    names = {f"{_pair_stem(r['source'], r['target'])}.png" for r in rows}
+    keep = {f"{stem(r['source'], r['target'])}.png" for r in worst}
+    names = {f"{stem(r['source'], r['target'])}.png" for r in rows}
     if pdir.is_dir():  # pictures of this dataset's pairs that are no longer among the worst
         for f in pdir.glob("*.png"):
             if f.name in names and f.name not in keep:
@@ -486,9 +297,10 @@ def _write_pictures(out: Path, bench: Benchmark, rows: list[dict[str, Any]], n: 
         return
     pdir.mkdir(exist_ok=True)
     for r in worst:
-        stem = _pair_stem(r["source"], r["target"])
-        with np.load(out / "maps" / f"{stem}.npz") as z:
-            mapping, points, errors = z["map"], z["points"], z["errors"]
+        arrays = _pair_arrays(out, stem(r["source"], r["target"]))
+        if arrays is None:
+            continue
+        mapping, points, errors = arrays
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", ShapeWarning)
             S = Shape.load(bench.mesh_path(r["source"]))
@@ -498,67 +310,10 @@ def _write_pictures(out: Path, bench: Benchmark, rows: list[dict[str, Any]], n: 
             S,
             T,
             mapping,
-            pdir / f"{stem}.png",
+            pdir / f"{stem(r['source'], r['target'])}.png",
             errors=(points, errors),
             title=f"{bench.name}: {r['source']} -> {r['target']}, mean error {r['mean']:.3f}{flip}",
         )
-
-
-def _run_threads(
-    bench: Benchmark,
-    shapes: _Shapes,
-    todo: list[tuple[str, str]],
-    matcher: Callable[..., Any],
-    options: dict[str, Any],
-    n_samples: int,
-    jobs: int,
-    writer: _Writer,
-    rows: list[dict[str, Any]],
-    prog: _PairProgress,
-    maps_dir: Path | None = None,
-) -> None:
-    """Worker threads take pairs in order; this thread writes every finished row."""
-    work: queue.Queue[tuple[str, str]] = queue.Queue()
-    for p in todo:
-        work.put(p)
-    results: queue.Queue[tuple[str, Any]] = queue.Queue()
-    stop = threading.Event()
-
-    def worker() -> None:
-        while not stop.is_set():
-            try:
-                s, t = work.get_nowait()
-            except queue.Empty:
-                break
-            try:
-                row = _run_pair(bench, shapes, s, t, matcher, options, n_samples, maps_dir)
-            except BaseException as exc:  # handed to the main thread
-                stop.set()
-                results.put(("error", exc))
-                break
-            shapes.release(s, t)
-            results.put(("row", row))
-        results.put(("exit", None))
-
-    threads = [threading.Thread(target=worker, daemon=True) for _ in range(min(jobs, len(todo)))]
-    for th in threads:
-        th.start()
-    error: BaseException | None = None
-    running = len(threads)
-    while running:
-        kind, payload = results.get()
-        if kind == "exit":
-            running -= 1
-        elif kind == "error":
-            error = error or payload
-        else:
-            writer.write(payload)
-            rows.append(payload)
-            prog.update(payload)
-    for th in threads:
-        th.join()
-    if error is not None:
-        raise error
 
 
 # -- references -------------------------------------------------------------------------
@@ -763,17 +518,6 @@ def _plot_curves(
 
 
 # -- CLI --------------------------------------------------------------------------------
-def _parse_option(text: str) -> tuple[str, Any]:
-    if "=" not in text:
-        raise InputError(f"--option expects KEY=VALUE, got {text!r}")
-    k, v = text.split("=", 1)
-    try:
-        val = json.loads(v)
-    except ValueError:
-        val = v
-    return k.strip(), val
-
-
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     """Register the ``bench`` sub-command on an argparse ``subparsers`` object."""
     p = subparsers.add_parser(
@@ -783,25 +527,19 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
             "Match every pair of DATASET_DIR/pairs.tsv and score it under the Princeton "
             "benchmark protocol; writes OUT_DIR/results.jsonl, summary.md and curve.png. "
             "Re-running with the same OUT_DIR skips the pairs already done (and refuses "
-            "an OUT_DIR whose results were made with other options)."
+            "an OUT_DIR whose results were made with other options). The same engine as "
+            "`hkmatch batch`."
         ),
     )
     p.add_argument("dataset_dir", metavar="DATASET_DIR", help="folder with pairs.tsv and meshes/")
     p.add_argument("-o", "--out", required=True, metavar="OUT_DIR", help="output folder")
     p.add_argument("--limit", type=int, metavar="N", help="only the first N pairs")
     p.add_argument("--reference", metavar="TSV", help="published per-pair results to compare with")
-    p.add_argument("--jobs", type=int, default=1, metavar="J", help="pairs matched concurrently")
-    p.add_argument("--k", type=int, metavar="K", help="eigenpairs per shape (match option k)")
     p.add_argument(
-        "--times", type=int, metavar="T", help="number of time samples (match option n_times)"
+        "--jobs", type=int, default=1, metavar="J", help="with one worker: pairs run by threads"
     )
-    p.add_argument(
-        "--option",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="any other hkmatch.match option (VALUE parsed as JSON when possible); repeatable",
-    )
+    batch.add_engine_options(p, workers_default="1")
+    batch.add_match_options(p)
     p.add_argument(
         "--samples", type=int, default=1024, metavar="S", help="evaluation points per pair"
     )
@@ -819,11 +557,6 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 def run_cli(args: argparse.Namespace) -> int:
     """Run ``hkmatch bench`` from parsed arguments; returns the exit code."""
-    options: dict[str, Any] = dict(_parse_option(o) for o in args.option)
-    if args.k is not None:
-        options["k"] = args.k
-    if args.times is not None:
-        options["n_times"] = args.times
     t0 = time.perf_counter()
     rows = run_benchmark(
         args.dataset_dir,
@@ -831,16 +564,34 @@ def run_cli(args: argparse.Namespace) -> int:
         limit=args.limit,
         reference=args.reference,
         jobs=args.jobs,
-        match_options=options,
+        match_options=batch.match_options_of(args),
         progress=not args.quiet,
         n_samples=args.samples,
         pictures=args.pictures,
+        workers=args.workers,
+        scheduler=batch.scheduler_of(args),
+        cache=args.cache,
     )
+    ok = [r for r in rows if _ok(r)]
     if not args.quiet:
-        st = _dataset_stats(rows)
+        st = _dataset_stats(ok)
         sys.stderr.write(
-            f"{len(rows)} pairs: mean error {_fmt(st['mean'])}, frac < 0.25 "
+            f"{len(ok)} pairs: mean error {_fmt(st['mean'])}, frac < 0.25 "
             f"{_fmt(st['frac_below_0.25'])}, flip rate {_fmt(st['flip_rate'], 2)}; "
             f"{time.perf_counter() - t0:.1f}s; see {Path(args.out) / 'summary.md'}\n"
         )
+    failed = len(rows) - len(ok)
+    if failed:
+        for r in rows:
+            if not _ok(r):
+                print(
+                    f"hkmatch: failed: {r['source']} -> {r['target']}: {r.get('error')}",
+                    file=sys.stderr,
+                )
+        print(
+            f"hkmatch: error: {failed} of {len(rows)} pairs failed; see "
+            f"{Path(args.out) / 'results.jsonl'}",
+            file=sys.stderr,
+        )
+        return 1
     return 0

@@ -1,4 +1,4 @@
-"""The ``hkmatch`` command line: match, symmetry, demo, bench."""
+"""The ``hkmatch`` command line: match, show, symmetry, demo, batch, bench."""
 
 from __future__ import annotations
 
@@ -402,8 +402,9 @@ def build_parser() -> argparse.ArgumentParser:
     _common(p)
     p.set_defaults(func=_cmd_demo)
 
-    from . import bench
+    from . import batch, bench
 
+    batch.add_parser(sub)
     bench.add_parser(sub)
     return ap
 
