@@ -357,3 +357,28 @@ def test_cli_refuses_other_options_in_one_line(tmp_path, monkeypatch, capsys):
     assert main([*argv, "--k", "13"]) == 2
     err = capsys.readouterr().err.splitlines()
     assert len(err) == 1 and err[0].startswith("hkmatch: error: ") and "k=12" in err[0]
+
+
+def test_bench_runs_on_a_local_dask_cluster(tmp_path):
+    """One loop: bench is batch plus scoring, on any engine (scored on the worker)."""
+    pytest.importorskip("hkmatch._core")
+    pytest.importorskip("distributed")
+    import hkmatch
+    from hkmatch.datasets import articulated_pair
+
+    pair = articulated_pair(400, seed=1, permute=False)
+    d = tmp_path / "fig"
+    write_off(d / "meshes" / "s.off", pair.source_V, pair.source_F)
+    write_off(d / "meshes" / "t.off", pair.target_V, pair.target_F)
+    (d / "pairs.tsv").write_text("s\tt\nt\ts\n")
+    out = tmp_path / "o"
+    rows = bench.run_benchmark(
+        d, out, progress=False, match_options={"k": 30}, scheduler="local", workers=2, pictures=0
+    )
+    assert [(r["source"], r["target"]) for r in rows] == [("s", "t"), ("t", "s")]
+    assert all(r["status"] == "ok" and r["n_points"] > 0 and r["mean"] is not None for r in rows)
+    expected = hkmatch.match(str(d / "meshes" / "s.off"), str(d / "meshes" / "t.off"), k=30).map
+    np.testing.assert_array_equal(np.load(out / "maps" / "s__t.npy"), expected)
+    with np.load(out / "errors" / "s__t.npz") as z:
+        assert z["errors"].shape == (rows[0]["n_points"],)
+    assert json.loads((out / "summary.json").read_text())["engine"].startswith("dask")
