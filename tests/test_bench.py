@@ -219,15 +219,21 @@ def test_cli_parser(tmp_path, monkeypatch):
     assert lines(tmp_path / "o")[0]["n_points"] == 16
 
 
-def test_real_matcher_on_a_tiny_dataset(tmp_path):
-    pytest.importorskip("hkmatch._core")
+def figure_dataset(root, pairs="s\tt\n"):
+    """Two poses s, t of the small articulated figure (exact ground truth)."""
     from hkmatch.datasets import articulated_pair
 
     pair = articulated_pair(400, seed=1, permute=False)
-    d = tmp_path / "fig"
+    d = root / "fig"
     write_off(d / "meshes" / "s.off", pair.source_V, pair.source_F)
     write_off(d / "meshes" / "t.off", pair.target_V, pair.target_F)
-    (d / "pairs.tsv").write_text("s\tt\n")
+    (d / "pairs.tsv").write_text(pairs)
+    return d
+
+
+def test_real_matcher_on_a_tiny_dataset(tmp_path):
+    pytest.importorskip("hkmatch._core")
+    d = figure_dataset(tmp_path)
     rows = bench.run_benchmark(d, tmp_path / "o", progress=False, match_options={"k": 30})
     assert rows[0]["n_points"] > 0 and rows[0]["mean"] is not None
     assert len(rows[0]["landmarks"]) >= 1
@@ -364,13 +370,8 @@ def test_bench_runs_on_a_local_dask_cluster(tmp_path):
     pytest.importorskip("hkmatch._core")
     pytest.importorskip("distributed")
     import hkmatch
-    from hkmatch.datasets import articulated_pair
 
-    pair = articulated_pair(400, seed=1, permute=False)
-    d = tmp_path / "fig"
-    write_off(d / "meshes" / "s.off", pair.source_V, pair.source_F)
-    write_off(d / "meshes" / "t.off", pair.target_V, pair.target_F)
-    (d / "pairs.tsv").write_text("s\tt\nt\ts\n")
+    d = figure_dataset(tmp_path, pairs="s\tt\nt\ts\n")
     out = tmp_path / "o"
     rows = bench.run_benchmark(
         d, out, progress=False, match_options={"k": 30}, scheduler="local", workers=2, pictures=0

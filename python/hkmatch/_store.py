@@ -112,14 +112,14 @@ def read_results(path: Path) -> list[dict[str, Any]]:
         keep = data[:good]
         if keep and not keep.endswith(b"\n"):
             keep += b"\n"
-        write_atomic(path, lambda fh: _write_synced(fh, keep))
+
+        def write(fh: Any) -> None:
+            fh.write(keep)
+            fh.flush()
+            os.fsync(fh.fileno())
+
+        write_atomic(path, write)
     return rows
-
-
-def _write_synced(fh: Any, data: bytes) -> None:
-    fh.write(data)
-    fh.flush()
-    os.fsync(fh.fileno())
 
 
 class ResultWriter:
@@ -141,17 +141,18 @@ class ResultWriter:
         os.close(self.fd)
 
 
-def write_array(path: Path, arr: np.ndarray) -> None:
+def write_array(path: Path, arr: np.ndarray | dict[str, np.ndarray]) -> None:
     """Write ``arr`` as ``.npy`` (or ``.npz`` of its fields for a dict), whole or not at all."""
-    if isinstance(arr, dict):
-        write_atomic(path, lambda fh: (np.savez_compressed(fh, **arr), _sync(fh)))
-    else:
-        write_atomic(path, lambda fh: (np.save(fh, arr), _sync(fh)))
 
+    def write(fh: Any) -> None:
+        if isinstance(arr, dict):
+            np.savez_compressed(fh, **arr)  # type: ignore[arg-type]
+        else:
+            np.save(fh, arr)
+        fh.flush()
+        os.fsync(fh.fileno())
 
-def _sync(fh: Any) -> None:
-    fh.flush()
-    os.fsync(fh.fileno())
+    write_atomic(path, write)
 
 
 def clean_temporaries(directory: Path) -> None:

@@ -32,6 +32,7 @@ processes, each limited to ``cores // N`` BLAS and Rust threads; ``client=`` (or
 from __future__ import annotations
 
 import concurrent.futures as cf
+import dataclasses
 import glob
 import hashlib
 import inspect
@@ -154,13 +155,19 @@ def plan_pairs(
 
 # -- options ----------------------------------------------------------------------------
 def _match_defaults() -> dict[str, Any]:
-    from .matching import match
+    """Every option of :func:`hkmatch.match` and its default."""
+    from . import matching
 
-    return {
+    out = {
         n: p.default
-        for n, p in inspect.signature(match).parameters.items()
+        for n, p in inspect.signature(matching.match).parameters.items()
         if p.kind is inspect.Parameter.KEYWORD_ONLY
     }
+    options = getattr(matching, "MatchOptions", None)  # match(..., options=, **overrides)
+    if options is not None and dataclasses.is_dataclass(options):
+        out.pop("options", None)
+        out.update({f.name: f.default for f in dataclasses.fields(options)})
+    return out
 
 
 def identity_options(options: dict[str, Any], *, check: bool = True) -> dict[str, Any]:
@@ -199,16 +206,21 @@ _SHAPES: OrderedDict[tuple[str, str], Shape] = OrderedDict()
 _SHAPES_LOCK = threading.Lock()
 
 
-def _shape(path: str, cache: str) -> Shape:
-    """The shape of ``path``, kept in this process (a few, most recently used)."""
+def _shape(path: str, cache: str, caught: list[str] | None = None) -> Shape:
+    """The shape of ``path``, kept in this process (a few, most recently used).
+
+    The :class:`ShapeWarning` messages of a fresh load are appended to ``caught``.
+    """
     key = (path, cache)
     with _SHAPES_LOCK:
         if key in _SHAPES:
             _SHAPES.move_to_end(key)
             return _SHAPES[key]
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", ShapeWarning)
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always" if caught is not None else "ignore", ShapeWarning)
         sh = Shape.load(path, cache_dir=cache)
+    if caught is not None:
+        caught.extend(str(w.message) for w in seen if issubclass(w.category, ShapeWarning))
     with _SHAPES_LOCK:
         _SHAPES[key] = sh
         # keep the two newest always, older ones while they fit the budget
@@ -237,10 +249,9 @@ def _worker_info() -> dict[str, Any]:
 def _shape_task(name: str, path: str, cache: str, k: int) -> dict[str, Any]:
     """Load a mesh and compute (or find) its spectrum in the cache; small result only."""
     t0 = time.perf_counter()
+    caught: list[str] = []
     try:
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always", ShapeWarning)
-            sh = Shape.load(path, cache_dir=cache)
+        sh = _shape(path, cache, caught)  # kept: this worker's pairs reuse it
         t1 = time.perf_counter()
         cache_file = Path(cache) / f"spectrum-{sh._cache_key(k)}.npz"
         computed = not cache_file.exists()
@@ -256,7 +267,7 @@ def _shape_task(name: str, path: str, cache: str, k: int) -> dict[str, Any]:
         "cache_file": cache_file.name,
         "computed": computed,
         "seconds": {"load": t1 - t0, "spectrum": t2 - t1},
-        "warnings": [str(w.message) for w in caught if issubclass(w.category, ShapeWarning)],
+        "warnings": caught,
         "worker": _worker_info(),
     }
 
@@ -301,7 +312,9 @@ def _pair_task(job: dict[str, Any]) -> dict[str, Any]:
         stage = "match"
         matcher = job.get("matcher")
         if matcher is None:
-            from .matching import match as matcher
+            from .matching import match
+
+            matcher = match
         t1 = time.perf_counter()
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", ShapeWarning)
@@ -533,10 +546,14 @@ class _Dask:
         return list(done)
 
     def result(self, handle: Any) -> Any:
+        # a task lost with its worker is re-run by the scheduler itself (up to its
+        # allowed-failures, then KilledWorker); the tasks catch their own errors
         try:
             return handle.result()
         except self.distributed.KilledWorker:
-            raise _Lost(MAX_ATTEMPTS) from None
+            raise _Lost(f"the Dask workers running this task died {MAX_ATTEMPTS} times") from None
+        except Exception as exc:  # cancelled by the scheduler, a lost connection
+            raise _Lost(f"the Dask task failed: {_reason(exc)}") from None
 
     def close(self, cancel: bool = False) -> None:
         for obj in self.own:
@@ -792,13 +809,13 @@ class _Driver:
         new_rows: list[dict[str, Any]] = []
         shapes: dict[str, dict[str, Any]] = {}
         fatal: str | None = None
-        engine = None
+        engine: Any = None
         try:
             engine = self.make_engine() if todo else None
             names = list(dict.fromkeys(n for p in todo for n in p))
             waiting: dict[str, list[tuple[str, str]]] = {n: [] for n in names}
             pending: dict[Any, _Task] = {}
-            k = int(self.options.get("k", 100))
+            k = int(self.options.get("k", _match_defaults()["k"]))
 
             def submit(task: _Task) -> None:
                 task.attempts += 1
@@ -878,7 +895,7 @@ class _Driver:
                         if task.attempts < MAX_ATTEMPTS and fatal is None:
                             submit(task)
                             continue
-                        res = _lost_result(task)
+                        res = _lost_result(task, lost.args[0] if lost.args else None)
                     if task.kind == "shape":
                         shapes[res["name"]] = res
                         for s, t in waiting.pop(res["name"], []):
@@ -954,10 +971,9 @@ class _Driver:
         return summ
 
 
-def _lost_result(task: _Task) -> dict[str, Any]:
-    why = (
-        f"the worker process died {MAX_ATTEMPTS} times while running this task "
-        "(out of memory, or killed)"
+def _lost_result(task: _Task, why: str | None = None) -> dict[str, Any]:
+    why = (why or f"the worker process died {MAX_ATTEMPTS} times while running it") + (
+        " (out of memory, or killed?)"
     )
     if task.kind == "shape":
         return {"name": task.args[0], "error": why}
@@ -1024,7 +1040,7 @@ def run(
         ``.summary``) for the :class:`Summary`.  Errors of the inputs or of ``out`` are
         raised here, before anything runs.
     """
-    items = (
+    items: list[Any] = (
         [pairs_or_meshes]
         if isinstance(pairs_or_meshes, (str, os.PathLike))
         else list(pairs_or_meshes)
