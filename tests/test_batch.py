@@ -217,6 +217,9 @@ def test_a_corrupt_mesh_fails_its_pair_and_the_rest_complete(shapes, tmp_path, c
     assert main([*argv, "--template", "p0", "-o", str(out), "--workers", "1", "--k", str(K)]) == 1
     err = capsys.readouterr().err
     assert "hkmatch: error: 1 of 3 pairs failed" in err
+    # the progress (a log here, not a terminal): shapes, then pairs with failures, rate, ETA
+    assert "4/4 shapes" in err and "(bad failed)" in err
+    assert "3/3 pairs  1 failed" in err and "pairs/min" in err and "ETA" in err
     rows = records(out)
     errors = [r for r in rows if r["status"] == "error"]
     assert len(rows) == 3 and len(errors) == 1

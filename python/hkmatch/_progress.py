@@ -155,6 +155,20 @@ class PairProgress:
         elapsed = time.perf_counter() - self.t0
         return 60.0 * (self.done - self.start_done) / elapsed if elapsed > 0 else float("nan")
 
+    def shape(self, name: str, done: int, total: int, *, failed: bool = False) -> None:
+        """Report the per-shape stage: ``done`` of ``total`` shapes ready."""
+        if not self.enabled:
+            return
+        what = "failed" if failed else "ready"
+        line = f"{_bar(done, total)} {done}/{total} shapes  ({name} {what})"
+        if self.tty:
+            self.stream.write("\r" + line.ljust(100))
+            if done == total:
+                self.stream.write("\n")
+        else:
+            self.stream.write(line + "\n")
+        self.stream.flush()
+
     def update(self, row: dict, *, failed: bool = False) -> None:
         """Count one finished pair (``row`` names its ``source`` and ``target``)."""
         self.done += 1

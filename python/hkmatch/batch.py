@@ -898,6 +898,7 @@ class _Driver:
                         res = _lost_result(task, lost.args[0] if lost.args else None)
                     if task.kind == "shape":
                         shapes[res["name"]] = res
+                        prog.shape(res["name"], len(shapes), len(names), failed="error" in res)
                         for s, t in waiting.pop(res["name"], []):
                             if s in shapes and t in shapes and fatal is None:
                                 pair_ready(s, t)
