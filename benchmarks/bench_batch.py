@@ -8,7 +8,7 @@
 engine into a fresh OUT (spectra computed in the run): pairs per minute, the share of
 worker time spent on the per-shape stage, and how many spectra were computed (one per
 shape: the cache files and the shape records say so).
-``kill``: 20 SCAPE meshes, ``--template mesh000 --both`` (38 pairs) on 2 workers; an
+``kill``: 20 SCAPE meshes, ``--template mesh000`` (19 pairs) on 2 workers; an
 uninterrupted run, then a run whose client (or one Dask worker of ``--scheduler local``)
 is killed with SIGKILL after half the pairs, and the same command again: every pair
 exactly once, maps equal to the uninterrupted run's, the time overhead.
@@ -112,7 +112,7 @@ def _count_ok(out: Path) -> int:
 def kill(a: argparse.Namespace) -> None:
     meshes = [str(m) for m in scape()]
     engine = ENGINES["w2"] if a.what == "client" else ENGINES["local2"]
-    args = [*meshes, "--template", "mesh000", "--both", *engine]
+    args = [*meshes, "--template", "mesh000", *engine]
     header()
     base = a.out / f"base-{a.what}"
     t_base = batch(args, base) if not (base / "summary.json").exists() else None
