@@ -1,7 +1,8 @@
 """Batch throughput, kill-and-resume and worker memory of ``hkmatch batch``.
 
-    python benchmarks/bench_batch.py throughput OUT [--pairs 100] [--engines w1,w2,local2]
-    python benchmarks/bench_batch.py kill OUT --what client|worker
+    python benchmarks/bench_batch.py throughput OUT [--pairs 100] [--first N] [--engines w1,w2]
+    python benchmarks/bench_batch.py kill OUT --what client|worker [--pairs 100 --first N]
+                                     [--baseline B]
     python benchmarks/bench_batch.py memory OUT [--shapes 3]
 
 ``throughput``: a fixed set of ordered pairs (seeded) of the first 20 SCAPE meshes, each
@@ -84,15 +85,21 @@ def report(out: Path, wall: float) -> dict:
     }
 
 
-def throughput(a: argparse.Namespace) -> None:
-    meshes = scape()
-    names = [m.stem for m in meshes]
+def pairs_file(out: Path, n: int, first: int | None) -> Path:
+    """The fixed ``n`` ordered pairs (seeded) of the 20 meshes, sorted; the first ``first``."""
+    names = [m.stem for m in scape()]
     allp = [(s, t) for s in names for t in names if s != t]
     random.Random(0).shuffle(allp)
-    pairs = sorted(allp[: a.pairs])
-    a.out.mkdir(parents=True, exist_ok=True)
-    tsv = a.out / f"pairs{a.pairs}.tsv"
+    pairs = sorted(allp[:n])[:first]
+    out.mkdir(parents=True, exist_ok=True)
+    tsv = out / f"pairs{n}{f'-first{first}' if first else ''}.tsv"
     tsv.write_text("".join(f"{s}\t{t}\n" for s, t in pairs))
+    return tsv
+
+
+def throughput(a: argparse.Namespace) -> None:
+    meshes = scape()
+    tsv = pairs_file(a.out, a.pairs, a.first)
     header()
     for eng in a.engines.split(","):
         out = a.out / eng
@@ -112,10 +119,15 @@ def _count_ok(out: Path) -> int:
 def kill(a: argparse.Namespace) -> None:
     meshes = [str(m) for m in scape()]
     engine = ENGINES["w2"] if a.what == "client" else ENGINES["local2"]
-    args = [*meshes, "--template", "mesh000", *engine]
+    if a.pairs:  # the throughput run's pairs, its OUT as the uninterrupted baseline
+        args = ["--pairs", str(pairs_file(a.out, a.pairs, a.first)), *meshes, *engine]
+    else:
+        args = [*meshes, "--template", "mesh000", *engine]
     header()
-    base = a.out / f"base-{a.what}"
+    base = a.baseline or a.out / f"base-{a.what}"
     t_base = batch(args, base) if not (base / "summary.json").exists() else None
+    if t_base is None:
+        t_base = json.loads((base / "summary.json").read_text())["seconds"]
     n = len(records(base))
     out = a.out / f"killed-{a.what}"
     cmd = ["hkmatch", "batch", *args, "-o", str(out), "--quiet"]
@@ -220,11 +232,15 @@ def main() -> None:
     p = sub.add_parser("throughput")
     p.add_argument("out", type=Path)
     p.add_argument("--pairs", type=int, default=100)
+    p.add_argument("--first", type=int, help="only the first N of those pairs")
     p.add_argument("--engines", default="w1,w2,local2")
     p.set_defaults(func=throughput)
     p = sub.add_parser("kill")
     p.add_argument("out", type=Path)
     p.add_argument("--what", choices=["client", "worker"], required=True)
+    p.add_argument("--pairs", type=int, help="the throughput pairs instead of --template mesh000")
+    p.add_argument("--first", type=int, help="only the first N of those pairs")
+    p.add_argument("--baseline", type=Path, help="an uninterrupted OUT of the same command")
     p.set_defaults(func=kill)
     p = sub.add_parser("memory")
     p.add_argument("out", type=Path)
