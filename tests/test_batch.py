@@ -132,6 +132,7 @@ def test_process_pool_api_streams_results_equal_to_match(shapes, tmp_path):
     # a second run into the same folder: nothing to do
     again = batch.run([d], out, workers=2, k=K).wait()
     assert again.matched == 0 and again.resumed == 6 and len(records(out)) == 6
+    assert json.loads((out / "summary.json").read_text())["matched"] == 6  # the real run's
 
 
 def test_local_dask_cluster_gives_the_same_maps(shapes, tmp_path, capsys):

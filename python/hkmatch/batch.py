@@ -967,8 +967,9 @@ class _Driver:
             ],
             shapes=shape_list,
         )
-        text = (json.dumps(summ.to_json(), indent=2) + "\n").encode()
-        write_atomic(self.out / "summary.json", lambda fh: fh.write(text))
+        if self.todo or not (self.out / "summary.json").exists():  # keep the last real run's
+            text = (json.dumps(summ.to_json(), indent=2) + "\n").encode()
+            write_atomic(self.out / "summary.json", lambda fh: fh.write(text))
         return summ
 
 
