@@ -219,15 +219,21 @@ def test_cli_parser(tmp_path, monkeypatch):
     assert lines(tmp_path / "o")[0]["n_points"] == 16
 
 
-def test_real_matcher_on_a_tiny_dataset(tmp_path):
-    pytest.importorskip("hkmatch._core")
+def figure_dataset(root, pairs="s\tt\n"):
+    """Two poses s, t of the small articulated figure (exact ground truth)."""
     from hkmatch.datasets import articulated_pair
 
     pair = articulated_pair(400, seed=1, permute=False)
-    d = tmp_path / "fig"
+    d = root / "fig"
     write_off(d / "meshes" / "s.off", pair.source_V, pair.source_F)
     write_off(d / "meshes" / "t.off", pair.target_V, pair.target_F)
-    (d / "pairs.tsv").write_text("s\tt\n")
+    (d / "pairs.tsv").write_text(pairs)
+    return d
+
+
+def test_real_matcher_on_a_tiny_dataset(tmp_path):
+    pytest.importorskip("hkmatch._core")
+    d = figure_dataset(tmp_path)
     rows = bench.run_benchmark(d, tmp_path / "o", progress=False, match_options={"k": 30})
     assert rows[0]["n_points"] > 0 and rows[0]["mean"] is not None
     assert len(rows[0]["landmarks"]) >= 1
@@ -269,8 +275,10 @@ def test_pictures_of_the_worst_pairs(tmp_path):
     assert got == sorted(f"{r['source']}__{r['target']}.png" for r in worst)
     img = mpimg.imread(str(out / "pairs" / "a2__a0.png"))
     assert img.shape[:2] == (1000 + 26, 1550) and np.ptp(img[..., :3]) > 0.5
-    with np.load(out / "maps" / "a0__a1.npz") as z:
-        assert z["map"].shape == (162,) and z["points"].shape == z["errors"].shape == (64,)
+    # the store of hkmatch batch: the map in maps/, the evaluated points and errors in errors/
+    assert np.load(out / "maps" / "a0__a1.npy").shape == (162,)
+    with np.load(out / "errors" / "a0__a1.npz") as z:
+        assert z["points"].shape == z["errors"].shape == (64,)
     # fewer pictures on a re-run: the surplus one goes
     bench.run_benchmark(d, out, matcher=Matcher(), progress=False, n_samples=64, pictures=1)
     assert [p.name for p in (out / "pairs").iterdir()] == ["a2__a0.png"]
@@ -355,3 +363,23 @@ def test_cli_refuses_other_options_in_one_line(tmp_path, monkeypatch, capsys):
     assert main([*argv, "--k", "13"]) == 2
     err = capsys.readouterr().err.splitlines()
     assert len(err) == 1 and err[0].startswith("hkmatch: error: ") and "k=12" in err[0]
+
+
+def test_bench_runs_on_a_local_dask_cluster(tmp_path):
+    """One loop: bench is batch plus scoring, on any engine (scored on the worker)."""
+    pytest.importorskip("hkmatch._core")
+    pytest.importorskip("distributed")
+    import hkmatch
+
+    d = figure_dataset(tmp_path, pairs="s\tt\nt\ts\n")
+    out = tmp_path / "o"
+    rows = bench.run_benchmark(
+        d, out, progress=False, match_options={"k": 30}, scheduler="local", workers=2, pictures=0
+    )
+    assert [(r["source"], r["target"]) for r in rows] == [("s", "t"), ("t", "s")]
+    assert all(r["status"] == "ok" and r["n_points"] > 0 and r["mean"] is not None for r in rows)
+    expected = hkmatch.match(str(d / "meshes" / "s.off"), str(d / "meshes" / "t.off"), k=30).map
+    np.testing.assert_array_equal(np.load(out / "maps" / "s__t.npy"), expected)
+    with np.load(out / "errors" / "s__t.npz") as z:
+        assert z["errors"].shape == (rows[0]["n_points"],)
+    assert json.loads((out / "summary.json").read_text())["engine"].startswith("dask")
