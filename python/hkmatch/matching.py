@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from ._threads import check as _check_threads
 from ._threads import limit as _limit_threads
 from .choice import OrientationTest, choose
 from .heat import _check_ids, _check_times
@@ -167,8 +168,7 @@ class MatchOptions:
             ("max_features", 1),
         ):
             object.__setattr__(self, name, _int_option(getattr(self, name), name, lo))
-        if self.threads is not None:
-            object.__setattr__(self, "threads", _int_option(self.threads, "threads", 1))
+        object.__setattr__(self, "threads", _check_threads(self.threads))
         if self.refine_vertices is not None:
             object.__setattr__(
                 self, "refine_vertices", _int_option(self.refine_vertices, "refine_vertices", 2)
