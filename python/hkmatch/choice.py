@@ -257,7 +257,7 @@ def choose(
             c
             for c in evaluated
             if sign * c.orientation > 0 and sign * c.orientation >= ORIENTATION_BAR * top
-        ] or evaluated
+        ] or list(evaluated)
         # a clearly better curvature overrides a smaller orientation deficit (a coarse
         # refinement at small k leaves the right map less clean than a wrong one)
         floor = QUALITY_RESOLUTION
