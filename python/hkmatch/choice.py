@@ -24,7 +24,7 @@ from scipy.spatial import cKDTree
 
 from . import fmap
 from .propagation import Problem, pointwise
-from .refine import _subsample, refine_map
+from .refine import read_rows, refine_map
 from .shape import Shape, Spectrum, outward_normals
 
 __all__ = ["Candidate", "Choice", "OrientationTest", "choose", "evaluate_pool", "mean_curvature"]
@@ -192,9 +192,7 @@ def evaluate_pool(
     t_desc = fmap.descriptor_times(pb.times)
     # the coarse refinement reads the initial map on its samples only (every iteration
     # but the last; the last starts from the samples' images): map just those
-    rows = None
-    if max(len(pb.s_ids), len(pb.t_ids)) > POOL_REFINE_VERTICES:
-        rows = _subsample(pb.src.V, pb.s_ids, POOL_REFINE_VERTICES)
+    rows = read_rows(pb.src, pb.s_ids, len(pb.t_ids), POOL_REFINE_VERTICES)
     out = []
     for r in pool:
         C = fmap.fit(pb.src, pb.tgt, pb.ss, pb.ts, sets[r], t_desc, orientation=orientation)

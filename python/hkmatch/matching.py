@@ -29,7 +29,7 @@ from ._threads import limit as _limit_threads
 from .choice import OrientationTest, choose
 from .heat import _check_ids, _check_times
 from .propagation import Problem, pointwise, residuals
-from .refine import _subsample, refine_map
+from .refine import read_rows, refine_map
 from .search import CANDIDATE_DTYPE, search, solution_dtype
 from .shape import InputError, as_shape
 
@@ -209,14 +209,6 @@ def _options(options: MatchOptions | None, values: dict[str, Any]) -> MatchOptio
     return dataclasses.replace(options, **values) if options else MatchOptions(**values)
 
 
-def _refine_rows(pb: Problem, opt: MatchOptions) -> np.ndarray | None:
-    """The source vertices whose initial image :func:`refine_map` reads (None: all)."""
-    n = opt.refine_vertices
-    if n is None or max(len(pb.s_ids), len(pb.t_ids)) <= n:
-        return None
-    return _subsample(pb.src.V, pb.s_ids, n)
-
-
 def _user_landmarks(landmarks: Any, src: Any, tgt: Any) -> np.ndarray:
     lm = np.asarray(landmarks)
     if lm.ndim == 1 and lm.size == 2:
@@ -384,7 +376,9 @@ def _match(
             full_dist[pb.s_ids] = dist
         else:
             # a subsampling refinement reads the map on its samples only
-            rows = _refine_rows(pb, opt) if opt.refine else None
+            rows = None
+            if opt.refine:
+                rows = read_rows(pb.src, pb.s_ids, len(pb.t_ids), opt.refine_vertices)
             full_map = pointwise(pb, ch.best.fmap, rows)
             if rows is None:
                 full_dist[pb.s_ids] = residuals(

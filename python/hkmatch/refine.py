@@ -135,6 +135,21 @@ def _subsample(V: np.ndarray, candidates: np.ndarray, m: int) -> np.ndarray:
     return np.sort(order[pick])
 
 
+def read_rows(
+    source: Shape, query: np.ndarray, n_data: int, max_vertices: int | None
+) -> np.ndarray | None:
+    """The source vertices whose initial image :func:`refine_map` reads (None: all).
+
+    ``query``: the matched referenced source vertices; ``n_data``: the referenced
+    target vertices.  With ``max_vertices`` below either count, every iteration but
+    the last runs on ``max_vertices`` samples of ``query`` and the last starts from
+    their images, so a caller may map just these.
+    """
+    if max_vertices is None or max(query.size, n_data) <= max_vertices:
+        return None
+    return _subsample(source.V, query, max_vertices)
+
+
 def refine_map(
     source: Shape,
     target: Shape,
@@ -253,10 +268,11 @@ def refine_map(
             raise InputError(f"`points` must be source vertex ids in [0, {n_s})")
         final = np.intersect1d(query, pts)
     sample, data_it = query, data
-    subsampled = False
-    if max_vertices is not None and max(query.size, data.size) > max_vertices:
-        subsampled = True
-        sample = _subsample(source.V, query, max_vertices)
+    rows = read_rows(source, query, data.size, max_vertices)
+    subsampled = rows is not None
+    if rows is not None:
+        assert max_vertices is not None  # read_rows samples only below max_vertices
+        sample = rows
         data_it = _subsample(target.V, data, max_vertices)
     w = mass[sample]
     T = T0[sample]
