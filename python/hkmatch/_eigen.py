@@ -100,7 +100,7 @@ class FastSpectrum:
 
 
 def _cholesky(A: sp.spmatrix):  # type: ignore[no-untyped-def]
-    import cholespy
+    import cholespy  # type: ignore[import-untyped,unused-ignore]
 
     A = sp.coo_matrix(A)
     return cholespy.CholeskySolverD(
@@ -114,7 +114,7 @@ def _cholesky(A: sp.spmatrix):  # type: ignore[no-untyped-def]
 
 def _prolongator(L: sp.csr_matrix, mass: np.ndarray) -> sp.csr_matrix:
     """Smoothed-aggregation prolongator ``(I − ω D⁻¹ L) P_agg`` (n × m), D = the row masses."""
-    from pyamg.aggregation import standard_aggregation
+    from pyamg.aggregation import standard_aggregation  # type: ignore[import-untyped,unused-ignore]
 
     G = sp.csr_matrix(L, copy=True)
     G.data = np.abs(G.data)

@@ -62,7 +62,7 @@ def limit(threads: int | None) -> Iterator[int | None]:
     if n is None:
         yield None
         return
-    from threadpoolctl import threadpool_limits
+    from threadpoolctl import threadpool_limits  # type: ignore[import-untyped,unused-ignore]
 
     token = _CURRENT.set(n)
     try:

@@ -138,7 +138,7 @@ def mean_curvature(shape: Shape, t: float = 0.0) -> np.ndarray:
     preconditioned; ``t = 0``: unsmoothed).  Intrinsic time on the area-normalised
     shape, so the same at every resolution.
     """
-    key = ("mean_curvature", float(t))
+    key = f"mean_curvature_{float(t)!r}"
     if key not in shape._derived:
         L, M = shape.laplacian()
         m = M.diagonal()

@@ -631,7 +631,7 @@ class Shape:
         path = Path(directory) / name if directory else None
         cached = _read_cache(path, self) if path is not None else None
         if cached is None:
-            from threadpoolctl import threadpool_limits
+            from threadpoolctl import threadpool_limits  # type: ignore[import-untyped,unused-ignore]
 
             from . import _threads
 
