@@ -165,3 +165,69 @@ def test_pointwise_descent_matches_the_exhaustive_search(
     rows = np.arange(0, figure_source.n_vertices, 7)
     part = _pointwise(pb, C, rows)
     np.testing.assert_array_equal(part[rows], exhaustive[rows])
+
+
+def test_wave_kernel_signature_against_its_formula(small_sphere):
+    """WKS(x, e) = Σ_j φ_j(x)² g_e(λ_j) / Σ_j g_e(λ_j), evaluated one energy at a time."""
+    spec = small_sphere.spectrum(40)
+    W = fmap.wave_kernel_signature(spec)
+    assert W.shape == (small_sphere.n_vertices, fmap.WKS_ENERGIES // fmap.WKS_EVERY)
+    lam, phi = spec.evals[1:], spec.evecs[:, 1:]  # λ_0 = 0 is left out
+    grid = np.linspace(np.log(lam[0]), np.log(lam[-1]), fmap.WKS_ENERGIES)
+    sigma = fmap.WKS_SIGMA * (grid[1] - grid[0])
+    for col, e in enumerate(grid[:: fmap.WKS_EVERY]):
+        g = np.exp(-((e - np.log(lam)) ** 2) / (2 * sigma**2))
+        np.testing.assert_allclose(W[:, col], phi**2 @ g / g.sum(), rtol=1e-12, atol=1e-14)
+    # band-pass averages of φ_j²: M-weighted means are 1 / area = 1
+    m = small_sphere.laplacian()[1].diagonal()
+    np.testing.assert_allclose(m @ W, 1.0, rtol=1e-9)
+
+
+def test_wave_kernel_signature_is_intrinsic(figure_source, figure_permuted):
+    """The same on a permuted copy, vertex for vertex (up to eigenvector signs: squared)."""
+    tgt, truth = figure_permuted
+    a = fmap.wave_kernel_signature(figure_source.spectrum(K_FIGURE))
+    b = fmap.wave_kernel_signature(tgt.spectrum(K_FIGURE))
+    np.testing.assert_allclose(b[truth], a, rtol=1e-5, atol=1e-6 * float(np.abs(a).max()))
+
+
+def test_descriptor_fit_recovers_a_permuted_copy(figure_source, figure_permuted):
+    """The landmark-free candidate: WKS descriptors and the orientation term alone."""
+    tgt, truth = figure_permuted
+    pb = _Problem(figure_source, tgt, K_FIGURE, 16, None)
+    ws, wt = fmap.wave_kernel_signature(pb.ss), fmap.wave_kernel_signature(pb.ts)
+    C = fmap.fit_descriptors(figure_source, tgt, pb.ss, pb.ts, ws, wt, orientation=1)
+    assert C.shape == (fmap.FIT_K, fmap.FIT_K)
+    err = float(np.mean(hkmatch.geodesic_error(tgt, _pointwise(pb, C), truth)))
+    assert err < 0.02
+    # and fit() is fit_descriptors() of the landmark heat kernels
+    lm = np.stack([np.array([2, 1019]), truth[[2, 1019]]], axis=1)
+    t = fmap.descriptor_times(pb.times)
+    Ds = fmap.landmark_descriptors(figure_source, pb.ss, lm[:, 0], t)
+    Dt = fmap.landmark_descriptors(tgt, pb.ts, lm[:, 1], t)
+    np.testing.assert_array_equal(
+        fmap.fit(figure_source, tgt, pb.ss, pb.ts, lm, t),
+        fmap.fit_descriptors(figure_source, tgt, pb.ss, pb.ts, Ds, Dt),
+    )
+
+
+def test_match_reports_the_descriptor_candidate(figure_source, figure_permuted, monkeypatch):
+    """When every landmark fit is useless the landmark-free candidate wins, and says so."""
+    from hkmatch import choice
+
+    tgt, truth = figure_permuted
+
+    def useless(source, target, ss, ts, landmarks, times, *, k=fmap.FIT_K, orientation=1):
+        return np.zeros((k, k))  # every vertex collapses onto one target vertex
+
+    monkeypatch.setattr(choice.fmap, "fit", useless)
+    m = hkmatch.match(figure_source, tgt, k=K_FIGURE)
+    assert m.origin == "descriptors"
+    err = float(np.mean(hkmatch.geodesic_error(tgt, m.map, truth)))
+    assert err < 0.01
+    # its landmarks are the lowest-energy set's source points and their images
+    best = m.solutions["landmarks"][0]
+    np.testing.assert_array_equal(m.landmarks[:, 0], best[:, 0])
+    np.testing.assert_array_equal(m.landmarks[:, 1], m.map[best[:, 0]])
+    assert np.isfinite(m.energy) and np.all(np.isfinite(m.distance[m.map >= 0]))
+    assert m.orientation > 0.9

@@ -338,6 +338,7 @@ def _pair_task(job: dict[str, Any]) -> dict[str, Any]:
         row.update(
             {
                 "landmarks": lm.tolist(),
+                "origin": str(getattr(m, "origin", "landmarks")),
                 "energy": _store.num(getattr(m, "energy", None)),
                 "runner_up_ratio": _store.num(getattr(m, "runner_up_ratio", None)),
                 "orientation": _store.num(getattr(m, "orientation", None)),

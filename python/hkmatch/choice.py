@@ -11,6 +11,13 @@ kernel at the resolved scales does not see:
 - the mean-curvature error (:func:`mean_curvature`): how well the map carries the
   shape of a face, of toes and of thumbs over; a front/back-turned body preserves
   orientation but not that.
+
+Beside the landmark sets the pool holds one landmark-free candidate: the
+orientation-aware functional map that carries the shapes' wave kernel signatures
+(:func:`hkmatch.fmap.wave_kernel_signature`) onto each other.  It fails in other
+places than the landmark sets do (where two landmarks were placed on swapped parts
+it often has the parts right, and the reverse), and it is judged by the same
+orientation and curvature tests.
 """
 
 from __future__ import annotations
@@ -159,7 +166,12 @@ def mean_curvature(shape: Shape, t: float = 0.0) -> np.ndarray:
 
 
 class Candidate:
-    """One landmark set of the pool: its functional map, coarse refinement and scores."""
+    """One solution of the pool: its functional map, coarse refinement and scores.
+
+    ``index`` is the landmark set's index into the search's sets, or -1 for the
+    landmark-free (wave kernel signature) candidate; ``energy`` is the set's ``E``
+    (inf for the landmark-free one, which has none).
+    """
 
     def __init__(self, index: int, fmap: np.ndarray, refined: np.ndarray) -> None:
         self.index = index
@@ -167,6 +179,12 @@ class Candidate:
         self.refined = refined
         self.orientation = 0.0
         self.curvature_error = 0.0
+        self.energy = float("inf")
+
+    @property
+    def from_landmarks(self) -> bool:
+        """Whether the candidate is a landmark set (not the descriptor candidate)."""
+        return self.index >= 0
 
 
 def evaluate_pool(
@@ -176,13 +194,16 @@ def evaluate_pool(
     orient: OrientationTest,
     *,
     orientation: int,
+    descriptors: bool = False,
 ) -> list[Candidate]:
     """Fit, coarsely refine and score every landmark set of ``pool``.
 
     Each set's orientation-aware functional map (:func:`hkmatch.fmap.fit`) gives a
     vertex map, refined by ZoomOut on ``POOL_REFINE_VERTICES`` samples; it is scored
     by its orientation and by the relative error of the mean curvature it carries
-    over (:func:`mean_curvature`) at the orientation test's vertices.
+    over (:func:`mean_curvature`) at the orientation test's vertices.  With
+    ``descriptors`` (and an orientation term), the landmark-free candidate fitted
+    to the wave kernel signatures comes last, with index -1.
     """
     need = np.union1d(orient.query, sets[pool].reshape(-1, 2)[:, 0])
     t_curv = curvature_time(pb.ss)
@@ -193,9 +214,17 @@ def evaluate_pool(
     # the coarse refinement reads the initial map on its samples only (every iteration
     # but the last; the last starts from the samples' images): map just those
     rows = read_rows(pb.src, pb.s_ids, len(pb.t_ids), POOL_REFINE_VERTICES)
+    fits = [
+        (r, fmap.fit(pb.src, pb.tgt, pb.ss, pb.ts, sets[r], t_desc, orientation=orientation))
+        for r in pool
+    ]
+    if descriptors and orientation:
+        ws = fmap.wave_kernel_signature(pb.ss)
+        wt = fmap.wave_kernel_signature(pb.ts)
+        C = fmap.fit_descriptors(pb.src, pb.tgt, pb.ss, pb.ts, ws, wt, orientation=orientation)
+        fits.append((-1, C))
     out = []
-    for r in pool:
-        C = fmap.fit(pb.src, pb.tgt, pb.ss, pb.ts, sets[r], t_desc, orientation=orientation)
+    for r, C in fits:
         ref = refine_map(
             pb.src,
             pb.tgt,
@@ -243,7 +272,14 @@ def choose(
     """Evaluate the pool and choose (see the module docs and :func:`hkmatch.match`, step 6)."""
     # symmetry(): the self-map wanted is the mirror, orientation reversing
     sign = (-1 if exclude_identity else 1) if resolve_flips else 0
-    evaluated = evaluate_pool(pb, sets, pool, orient, orientation=sign)
+    # the landmark-free candidate needs the orientation term (it has no energy to
+    # rank by) and is left out of symmetry(), whose self-map it would not find
+    evaluated = evaluate_pool(
+        pb, sets, pool, orient, orientation=sign, descriptors=not exclude_identity
+    )
+    for c in evaluated:
+        if c.from_landmarks:
+            c.energy = float(energies[c.index])
     if exclude_identity:
         same = [float(np.mean(c.refined[orient.query] == orient.query)) for c in evaluated]
         evaluated = [c for c, f in zip(evaluated, same) if f < 0.5] or evaluated
@@ -269,13 +305,13 @@ def choose(
             and max(c.curvature_error, floor) < CURVATURE_OVERRIDE * best_cu
         ]
         q = _quality(agree)
-        e_agree = np.array([energies[c.index] for c in agree])
+        e_agree = np.array([c.energy for c in agree])
         order_q = np.lexsort((np.arange(len(agree)), e_agree, q))
         ranked = [agree[i] for i in order_q]
         qual = q[order_q]
     else:
-        ranked = sorted(evaluated, key=lambda c: (energies[c.index], c.index))
-        qual = np.array([energies[c.index] for c in ranked])
+        ranked = sorted(evaluated, key=lambda c: (c.energy, c.index))
+        qual = np.array([c.energy for c in ranked])
     best = ranked[0]
     # runner-up: the best-scored candidate whose map is clearly different
     Vt = pb.tgt.V_normalized

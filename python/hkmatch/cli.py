@@ -163,7 +163,8 @@ def _report(m: Any, args: argparse.Namespace, extra: dict[str, Any]) -> dict[str
     return {
         **extra,
         "landmarks": m.landmarks.tolist(),
-        "energy": m.energy,
+        "origin": m.origin,
+        "energy": None if not np.isfinite(m.energy) else m.energy,
         "runner_up_ratio": None if not np.isfinite(m.runner_up_ratio) else m.runner_up_ratio,
         "orientation": None if not np.isfinite(m.orientation) else m.orientation,
         "timings": m.timings,
@@ -267,7 +268,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         f"hkmatch demo: articulated figure, {src.n_vertices} source / {tgt.n_vertices} target "
         f"vertices (target permuted, rotated, scaled), seed {args.seed}"
     )
-    print(f"  landmarks            {m.landmarks.tolist()}")
+    print(f"  landmarks            {m.landmarks.tolist()}   (from {m.origin})")
     print(f"  runner-up ratio      {m.runner_up_ratio:.3f}   orientation {m.orientation:+.2f}")
     print(f"  exact vertex         {np.mean(m.map == pair.truth):7.1%}")
     print(f"  geodesic error<=0.01 {np.mean(err <= 0.01):7.1%}")

@@ -34,7 +34,13 @@ import numpy as np
 from .heat import heat_kernel
 from .shape import Shape, Spectrum, outward_normals
 
-__all__ = ["fit", "landmark_descriptors", "orientation_operators"]
+__all__ = [
+    "fit",
+    "fit_descriptors",
+    "landmark_descriptors",
+    "orientation_operators",
+    "wave_kernel_signature",
+]
 
 #: eigenpairs of the coarse orientation-aware fit (ZoomOut refines from there)
 FIT_K = 30
@@ -43,6 +49,12 @@ W_LAPLACIAN = 0.1
 #: weight of the orientation term (relative to the descriptor term, with the
 #: operators normalised by their mean Frobenius norm)
 W_ORIENTATION = 0.01
+#: wave kernel signature (Aubry, Schlickewei and Cremers 2011): energies on a grid
+#: of WKS_ENERGIES log-eigenvalues from log λ_1 to log λ_k, every WKS_EVERY-th kept
+#: as a descriptor, bandwidth WKS_SIGMA grid steps (the paper's σ = 7 δ)
+WKS_ENERGIES = 100
+WKS_EVERY = 5
+WKS_SIGMA = 7.0
 #: faces per block in the operator assembly (bounds the memory at large n)
 _FACE_BLOCK = 1 << 16
 #: largest basis cache (float64 values) kept on a shape: faces × k × (3 + 1)
@@ -151,6 +163,29 @@ def descriptor_times(times: np.ndarray) -> np.ndarray:
     return np.asarray(times, dtype=np.float64)[idx]
 
 
+def wave_kernel_signature(spectrum: Spectrum) -> np.ndarray:
+    """Wave kernel signature of every vertex, ``(n, WKS_ENERGIES // WKS_EVERY)``.
+
+    ``WKS(x, e) = Σ_j φ_j(x)² g_e(λ_j) / Σ_j g_e(λ_j)`` with log-normal band-pass
+    filters ``g_e(λ) = exp(-(e − log λ)² / 2σ²)`` (Aubry, Schlickewei and Cremers,
+    "The Wave Kernel Signature", 2011).  The energies ``e`` span the log-spectrum
+    the spectrum resolves, ``[log λ_1, log λ_k]`` (``λ_1`` the first non-zero
+    eigenvalue), and ``σ`` is ``WKS_SIGMA`` steps of the energy grid: every default
+    comes from the spectrum, so the signature is the same at every resolution and
+    does not depend on the shape's scale beyond its spectrum.
+    """
+    lam = np.asarray(spectrum.evals, dtype=np.float64)
+    pos = lam > 1e-9 * max(float(lam.max()), 1e-300)
+    if not np.any(pos):
+        return np.zeros((spectrum.evecs.shape[0], 0))
+    ll = np.log(lam[pos])
+    e = np.linspace(ll.min(), ll.max(), WKS_ENERGIES)
+    sigma = WKS_SIGMA * (e[1] - e[0]) if ll.max() > ll.min() else 1.0
+    g = np.exp(-((e[:, None] - ll[None, :]) ** 2) / (2.0 * sigma**2))  # (E, k')
+    wks = (spectrum.evecs[:, pos] ** 2) @ (g / g.sum(axis=1, keepdims=True)).T
+    return np.ascontiguousarray(wks[:, ::WKS_EVERY])
+
+
 def fit(
     source: Shape,
     target: Shape,
@@ -183,10 +218,38 @@ def fit(
     (k, k) float64
         ``C`` with ``Φs[:, :k] C ≈ Φt[T, :k]``.
     """
-    k = int(min(k, ss.k, ts.k))
     lm = np.asarray(landmarks, dtype=np.int64).reshape(-1, 2)
     Ds = landmark_descriptors(source, ss, lm[:, 0], times)
     Dt = landmark_descriptors(target, ts, lm[:, 1], times)
+    return fit_descriptors(source, target, ss, ts, Ds, Dt, k=k, orientation=orientation)
+
+
+def fit_descriptors(
+    source: Shape,
+    target: Shape,
+    ss: Spectrum,
+    ts: Spectrum,
+    Ds: np.ndarray,
+    Dt: np.ndarray,
+    *,
+    k: int = FIT_K,
+    orientation: int = 1,
+) -> np.ndarray:
+    """Functional map ``C`` (``k × k``) carrying the descriptors ``Dt`` to ``Ds``.
+
+    The least-squares problem of the module docs for any corresponding descriptor
+    functions: ``Ds (n_s, d)`` on the source and ``Dt (n_t, d)`` on the target,
+    column ``j`` of one corresponding to column ``j`` of the other (the heat
+    kernels of landmark pairs in :func:`fit`; wave kernel signatures for the
+    landmark-free candidate of the flip and part-swap choice).  Each column pair is
+    scaled by the source column's M-norm.
+
+    Returns
+    -------
+    (k, k) float64
+        ``C`` with ``Φs[:, :k] C ≈ Φt[T, :k]``.
+    """
+    k = int(min(k, ss.k, ts.k))
     ms = source.laplacian()[1].diagonal()
     mt = target.laplacian()[1].diagonal()
     norm = np.sqrt(np.einsum("i,ij,ij->j", ms, Ds, Ds))

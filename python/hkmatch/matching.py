@@ -50,10 +50,12 @@ class Match:
     distance : (n_source,) float64
         L∞ residual ``‖Φ(x) − Ψ(map[x])‖∞`` in heat-kernel-map space (inf for -1).
     landmarks : (L, 2) int64
-        The (source, target) landmark pairs the map was propagated from.
+        The (source, target) landmark pairs the map was propagated from.  When
+        the landmark-free candidate won (``origin == "descriptors"``): the source
+        landmarks of the lowest-energy set and their images under the map.
     energy : float
-        ``E = Σ_x min_y ‖Φ(x) − Ψ(y)‖∞²`` of the chosen landmarks (without HKS
-        columns; on the search sample in automatic mode, on all vertices otherwise).
+        ``E = Σ_x min_y ‖Φ(x) − Ψ(y)‖∞²`` of ``landmarks`` (without HKS columns;
+        on the search sample in automatic mode, on all vertices otherwise).
     candidates : structured array (p int64, q int64, energy float64)
         The ranked single-landmark table of the automatic search (empty when the
         landmarks were given).
@@ -77,6 +79,10 @@ class Match:
         Seconds per stage.
     params : dict
         The options used.
+    origin : str
+        Where the map came from: ``"landmarks"`` (a landmark set of the search),
+        ``"descriptors"`` (the landmark-free wave-kernel-signature candidate of the
+        choice, step 6) or ``"given"`` (``landmarks`` were passed).
     """
 
     map: np.ndarray
@@ -90,6 +96,7 @@ class Match:
     times: np.ndarray
     timings: dict = field(default_factory=dict)
     params: dict = field(default_factory=dict)
+    origin: str = "landmarks"
 
     def __repr__(self) -> str:
         lm = ", ".join(f"({p}, {q})" for p, q in self.landmarks.tolist())
@@ -266,7 +273,9 @@ def match(
        distinct sets of lowest ``E`` each give an orientation-aware functional
        map (:func:`hkmatch.fmap.fit`: the heat kernels of the landmarks as
        descriptors, commutativity with the Laplacians and with the orientation
-       operators ``g ↦ ⟨n × ∇f, ∇g⟩``), converted to a vertex map, coarsely
+       operators ``g ↦ ⟨n × ∇f, ∇g⟩``); one more, landmark-free, candidate is the
+       same fit with the wave kernel signatures of the shapes as descriptors
+       (:func:`hkmatch.fmap.wave_kernel_signature`).  Each is converted to a vertex map, coarsely
        refined (ZoomOut on 1000 samples) and scored: the orientation test (100
        farthest-point cells of the source, 16 vertices each, their images
        averaged; the sign of ``n · (a − x) × (b − x)`` for triples of
@@ -338,6 +347,8 @@ def _match(
     cands = np.zeros(0, dtype=CANDIDATE_DTYPE)
     sols = np.zeros(0, dtype=solution_dtype(2))
     ratio = float("nan")
+    origin = "landmarks" if auto else "given"
+    sample = None
     if lm_user is None:
         found = search(
             pb,
@@ -360,9 +371,15 @@ def _match(
             )
         scores = np.full(len(found.sets), np.nan)
         for c in ch.evaluated:
-            scores[c.index] = c.orientation
+            if c.from_landmarks:
+                scores[c.index] = c.orientation
         cands, sols, ratio = found.candidates, found.solutions(scores), ch.runner_up_ratio
-        chosen, energy = found.sets[ch.best.index], float(found.energies[ch.best.index])
+        if ch.best.from_landmarks:
+            chosen, energy = found.sets[ch.best.index], float(found.energies[ch.best.index])
+        else:
+            # the landmark-free candidate: landmarks are implied once the map is known
+            origin, sample = "descriptors", found.sample
+            chosen, energy = found.sets[found.rank[0]].copy(), float("nan")
     else:
         chosen = lm_user
         with prog.stage("energy"):
@@ -381,12 +398,16 @@ def _match(
                 rows = read_rows(pb.src, pb.s_ids, len(pb.t_ids), opt.refine_vertices)
             full_map = pointwise(pb, ch.best.fmap, rows)
             if rows is None:
+                if sample is not None:
+                    chosen, energy = _implied(pb, chosen, full_map, sample, threads)
                 full_dist[pb.s_ids] = residuals(
                     pb, chosen, bool(opt.hks), full_map[pb.s_ids], threads
                 )
     if opt.refine:
         with prog.stage("refinement"):
             full_map = refine_map(src, tgt, full_map, k=opt.k, max_vertices=opt.refine_vertices)
+            if sample is not None:
+                chosen, energy = _implied(pb, chosen, full_map, sample, threads)
             full_dist[pb.s_ids] = residuals(pb, chosen, bool(opt.hks), full_map[pb.s_ids], threads)
     orientation = orient.score(full_map[orient.query])
     prog.close()
@@ -404,7 +425,19 @@ def _match(
         times=pb.times,
         timings=timings,
         params=opt.params(len(pb.times), not auto),
+        origin=origin,
     )
+
+
+def _implied(
+    pb: Problem, lm: np.ndarray, full_map: np.ndarray, sample: np.ndarray, threads: int | None
+) -> tuple[np.ndarray, float]:
+    """Landmarks of a map that came without: ``lm``'s source points and their images.
+
+    Their energy is on the search ``sample``, like the energies of the solutions.
+    """
+    out = np.stack([lm[:, 0], full_map[lm[:, 0]]], axis=1).astype(np.int64)
+    return out, float(pb.energies(out[None], sample, threads)[0])
 
 
 def symmetry(shape: Any, **options: Any) -> Match:

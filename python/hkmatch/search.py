@@ -46,12 +46,15 @@ class Search:
         ``E`` of every set on the search sample.
     rank : (s,) int64
         Indices of ``sets`` by increasing energy (ties by index).
+    sample : (n_sample,) int64
+        The source vertices the energies are summed over.
     """
 
     candidates: np.ndarray
     sets: np.ndarray
     energies: np.ndarray
     rank: np.ndarray
+    sample: np.ndarray
 
     def pool(self, n: int) -> list[int]:
         """The ``n`` lowest-energy distinct sets (as indices into ``sets``)."""
@@ -122,4 +125,4 @@ def search(
             raise InputError("no candidate landmark sets other than the identity")
         e_sets = pb.energies(sets, sample, threads)
         rank = np.lexsort((np.arange(len(e_sets)), e_sets))
-    return Search(candidates=cands, sets=sets, energies=e_sets, rank=rank)
+    return Search(candidates=cands, sets=sets, energies=e_sets, rank=rank, sample=sample)
