@@ -98,3 +98,53 @@ def test_shapes_must_be_shapes(figure_source):
         refine_map(figure_source, "mesh.off", ident)
     with pytest.raises(hkmatch.InputError, match="`source`"):
         refine_map(None, figure_source, ident)
+
+
+def _bidirectional_oracle(S, T, T0, k, k0, step):
+    """Bidirectional ZoomOut written out densely: both maps by brute-force nearest rows."""
+    ps, pt = S.spectrum(k).evecs, T.spectrum(k).evecs
+    ms, mt = S.laplacian()[1].diagonal(), T.laplacian()[1].diagonal()
+
+    def nearest(q, d):
+        d2 = (q**2).sum(1)[:, None] - 2 * q @ d.T + (d**2).sum(1)[None, :]
+        return np.argmin(d2, axis=1)
+
+    fwd, back = T0.copy(), None
+    sizes = list(range(k0, k, step)) + [k]
+    for it, ki in enumerate(sizes):
+        C = ps[:, :ki].T @ (ms[:, None] * pt[fwd, :ki])
+        if it == 0:
+            U, _, Vt = np.linalg.svd(C)
+            C = U @ Vt
+        if back is not None:
+            C = 0.5 * (C + (pt[:, :ki].T @ (mt[:, None] * ps[back, :ki])).T)
+        fwd = nearest(ps[:, :ki] @ C, pt[:, :ki])
+        back = nearest(pt[:, :ki] @ C.T, ps[:, :ki])
+    return fwd
+
+
+def test_bidirectional_matches_its_dense_oracle(figure_pair, figure_source, figure_target):
+    noisy = _noisy(figure_target, figure_pair.truth, steps=6)
+    out = refine_map(figure_source, figure_target, noisy, k=K_FIGURE, k0=8, step=4)
+    ref = _bidirectional_oracle(figure_source, figure_target, noisy, K_FIGURE, 8, 4)
+    # float32 products in the fast search may break exact ties differently
+    assert np.mean(out == ref) > 0.999
+
+
+def test_bidirectional_is_at_least_as_good_on_noisy_maps(
+    figure_pair, figure_source, figure_target
+):
+    """Noisy true maps, 10 of them: plain ZoomOut at k = 50 leaves a limb turned over
+    in 7 (measured 0.015-0.023), the bidirectional one none (0.0004 in all)."""
+    truth = figure_pair.truth
+    pts = hkmatch.evaluate.farthest_point_sampling(figure_source, 256)
+    plain, both = [], []
+    for seed in range(5):
+        for steps in (6, 10):
+            noisy = _noisy(figure_target, truth, steps=steps, seed=seed)
+            a = refine_map(figure_source, figure_target, noisy, k=K_FIGURE, bidirectional=False)
+            b = refine_map(figure_source, figure_target, noisy, k=K_FIGURE)
+            plain.append(_mean_error(figure_target, a, truth, pts))
+            both.append(_mean_error(figure_target, b, truth, pts))
+    assert max(both) < 0.002
+    assert np.mean(both) < 0.5 * np.mean(plain)

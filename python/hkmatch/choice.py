@@ -43,7 +43,7 @@ DIFFERENT_SOLUTION = 0.1
 POOL_REFINE_VERTICES = 1000
 #: a solution counts as orientation preserving when its orientation score is at
 #: least this fraction of the best score in the pool
-ORIENTATION_BAR = 0.8
+ORIENTATION_BAR = 0.7
 #: ... or at least this fraction when its curvature error is below CURVATURE_OVERRIDE
 #: times the best of those above the bar
 ORIENTATION_FLOOR = 0.5

@@ -284,7 +284,7 @@ def match(
        carries over at those vertices, the curvature smoothed by one implicit
        heat step at time ``2 / λ_k`` (the scale of a foot or a face, just below
        what the spectrum resolves).  Among the orientation-preserving ones
-       (score > 0 and at least 0.8 of the pool's best, or at least half of it
+       (score > 0 and at least 0.7 of the pool's best, or at least half of it
        with less than half the curvature error of those) the lowest curvature
        error wins.  Without ``resolve_flips`` there is no orientation term and
        the lowest ``E`` wins.
