@@ -131,9 +131,7 @@ def test_bidirectional_matches_its_dense_oracle(figure_pair, figure_source, figu
     assert np.mean(out == ref) > 0.999
 
 
-def test_bidirectional_is_at_least_as_good_on_noisy_maps(
-    figure_pair, figure_source, figure_target
-):
+def test_bidirectional_is_at_least_as_good_on_noisy_maps(figure_pair, figure_source, figure_target):
     """Noisy true maps, 10 of them: plain ZoomOut at k = 50 leaves a limb turned over
     in 7 (measured 0.015-0.023), the bidirectional one none (0.0004 in all)."""
     truth = figure_pair.truth

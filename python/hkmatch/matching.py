@@ -291,8 +291,10 @@ def match(
     7. Propagation (:mod:`hkmatch.propagation`): the winner's vertex map
        (``distance`` is its L∞ residual in the heat-kernel-map space of its
        landmarks, with the HKS block when ``hks``).
-    8. Refinement (``refine``, beyond the paper, :mod:`hkmatch.refine`): ZoomOut
-       spectral upsampling from ``k // 5`` to ``k`` eigenpairs, iterated on
+    8. Refinement (``refine``, beyond the paper, :mod:`hkmatch.refine`):
+       bidirectional ZoomOut spectral upsampling from ``k // 5`` to ``k``
+       eigenpairs (the map back is recovered from ``Cᵀ`` and ``C`` fitted to
+       both directions), iterated on
        ``refine_vertices`` farthest-point samples of each shape and extended to
        all vertices at the end.  ``distance`` and ``orientation`` then describe
        the refined map.

@@ -122,7 +122,11 @@ def search(
             exclude_identity=exclude_identity,
         )
         if len(sets) == 0:
-            raise InputError("no candidate landmark sets other than the identity")
+            raise InputError(
+                "no candidate landmark sets other than the identity"
+                if exclude_identity
+                else "no candidate landmark sets; give `landmarks` explicitly"
+            )
         e_sets = pb.energies(sets, sample, threads)
         rank = np.lexsort((np.arange(len(e_sets)), e_sets))
     return Search(candidates=cands, sets=sets, energies=e_sets, rank=rank, sample=sample)
