@@ -30,3 +30,12 @@ def stall_after(source, target, *, n, flag, **options):
         while True:
             time.sleep(1)
     return hkmatch.match(source, target, **options)
+
+
+def exit_now():
+    """End the worker process at once (as a crash would)."""
+    os._exit(1)
+
+
+def add(a, b):
+    return a + b

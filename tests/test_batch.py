@@ -266,3 +266,22 @@ def test_without_dask_the_default_engine_runs_and_scheduler_says_how_to_install(
         'pip install "hkmatch[dask]"'
     ]
     assert len(records(tmp_path / "a")) == 2
+
+
+def test_submit_to_a_pool_broken_before_any_result_was_read():
+    """A worker died, and the next submit comes before its future's result is read
+    (another task finished first): the engine replaces the pool instead of raising."""
+    eng = batch._Futures(1, processes=True)
+    try:
+        lost = eng.submit(batch_helpers.exit_now, key="crash")
+        import concurrent.futures as cf
+
+        cf.wait([lost], timeout=120)
+        assert lost.done()
+        fut = eng.submit(batch_helpers.add, 2, 3, key="next")
+        assert eng.result(fut) == 5
+        with pytest.raises(batch._Lost):
+            eng.result(lost)
+        assert eng.generation == 2
+    finally:
+        eng.close(cancel=True)

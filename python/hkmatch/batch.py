@@ -429,7 +429,15 @@ class _Futures:
         # BLAS reads its thread count when a worker process imports numpy: spawn with the
         # limits in the environment (worker processes are started by submit)
         with _environ(self.env):
-            fut = self.pool.submit(fn, *args)
+            try:
+                fut = self.pool.submit(fn, *args)
+            except BrokenProcessPool:
+                # a worker died and no result has told us yet (another task of the
+                # pool finished first): replace the pool now; the lost tasks' futures
+                # belong to the old generation and come back as _Lost
+                self.pool.shutdown(wait=False, cancel_futures=True)
+                self._start()
+                fut = self.pool.submit(fn, *args)
         fut.generation = self.generation  # type: ignore[attr-defined]
         return fut
 
