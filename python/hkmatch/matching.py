@@ -399,7 +399,7 @@ def _match(
             if opt.refine:
                 rows = read_rows(pb.src, pb.s_ids, len(pb.t_ids), opt.refine_vertices)
             full_map = pointwise(pb, ch.best.fmap, rows)
-            if rows is None:
+            if not opt.refine:  # otherwise `distance` describes the refined map only
                 if sample is not None:
                     chosen, energy = _implied(pb, chosen, full_map, sample, threads)
                 full_dist[pb.s_ids] = residuals(

@@ -122,9 +122,7 @@ def pointwise(pb: Problem, C: np.ndarray, rows: np.ndarray | None = None) -> np.
     each shape; every vertex starts from the image of its nearest sample (in 3-D)
     and descends on the target's edge graph, ``O(n)`` instead of ``O(n_s n_t)``.
     """
-    from scipy.spatial import cKDTree
-
-    from .refine import _descend, _nearest, _neighbours, _subsample
+    from .refine import _from_samples, _nearest, _subsample
 
     kf = C.shape[0]
     full = np.full(pb.src.n_vertices, -1, dtype=np.int64)
@@ -138,10 +136,8 @@ def pointwise(pb: Problem, C: np.ndarray, rows: np.ndarray | None = None) -> np.
         return full
     ss = _subsample(pb.src.V, pb.s_ids, POINTWISE_SAMPLES)
     ts = _subsample(pb.tgt.V, pb.t_ids, POINTWISE_SAMPLES)
-    start = ts[_nearest(pb.ss.evecs[ss, :kf] @ C, phi_t[ts])]
-    _, near = cKDTree(pb.src.V[ss]).query(pb.src.V[pb.s_ids])
-    query = pb.ss.evecs[pb.s_ids, :kf] @ C
-    full[pb.s_ids] = _descend(query, phi_t, _neighbours(pb.tgt), start[near])
+    phi_s = pb.ss.evecs[:, :kf]
+    full[pb.s_ids] = _from_samples(pb.src, pb.tgt, phi_s, phi_t, C, ss, ts, pb.s_ids)
     return full
 
 

@@ -111,6 +111,28 @@ def _descend(query: np.ndarray, data: np.ndarray, nbr: np.ndarray, start: np.nda
     return cur
 
 
+def _from_samples(
+    source: Shape,
+    target: Shape,
+    phi_s: np.ndarray,
+    phi_t: np.ndarray,
+    C: np.ndarray,
+    sample: np.ndarray,
+    data: np.ndarray,
+    final: np.ndarray,
+) -> np.ndarray:
+    """Images ``argmin_y ‖Φs[x] C − Φt[y]‖₂`` of the source vertices ``final``, in ``O(n)``.
+
+    An exhaustive search maps the source ``sample`` among the target vertices
+    ``data``; every vertex of ``final`` then starts from the image of its nearest
+    sample (in 3-D) and descends on the target's edge graph (:func:`_descend`).
+    """
+    workers = _threads.current() or -1
+    _, near = cKDTree(source.V[sample]).query(source.V[final], workers=workers)
+    start = data[_nearest(phi_s[sample] @ C, phi_t[data])][near]
+    return _descend(phi_s[final] @ C, phi_t, _neighbours(target), start)
+
+
 def _neighbours(shape: Shape) -> np.ndarray:
     """Padded neighbour table ``(n, 1 + max degree)`` of referenced vertices (self first)."""
     A = shape.adjacency().tocsr()
@@ -326,11 +348,7 @@ def refine_map(
         elif not subsampled:
             out[final] = data[_nearest(phi_s[final, :ki] @ C, phi_t[data, :ki])]
         else:
-            # every source vertex starts from the image of its nearest sample (in 3-D)
-            # and descends on the target's edge graph to its nearest neighbour
-            workers = _threads.current() or -1
-            _, near = cKDTree(source.V[sample]).query(source.V[final], workers=workers)
-            Tq = _nearest(phi_s[sample, :ki] @ C, phi_t[data_it, :ki])
-            start = data_it[Tq][near]
-            out[final] = _descend(phi_s[final, :ki] @ C, phi_t[:, :ki], _neighbours(target), start)
+            out[final] = _from_samples(
+                source, target, phi_s[:, :ki], phi_t[:, :ki], C, sample, data_it, final
+            )
     return out
