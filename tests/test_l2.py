@@ -1,11 +1,11 @@
-"""The Rust L2 nearest-neighbour search against brute force and scipy's kd-tree (oracles)."""
+"""The Rust L2 nearest-neighbour search and graph descent against numpy and scipy oracles."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 from hkmatch import _core
-from hkmatch.refine import _nearest
+from hkmatch.refine import _descend, _nearest, _neighbours
 from scipy.spatial import cKDTree
 
 
@@ -64,3 +64,55 @@ def test_l2_rejects_bad_input():
     with pytest.raises(ValueError, match="`threads` must be None or an integer >= 1, got 0"):
         _core.l2_nearest(x, x, threads=0)
     assert _nearest(np.zeros((0, 3)), x).shape == (0,)
+
+
+def _descend_numpy(query, data, nbr, start):
+    """Oracle: the descent in numpy, all queries one step at a time."""
+    cur = start.copy()
+    for _ in range(10_000):
+        cand = nbr[cur]  # (n, w)
+        diff = data[cand] - query[:, None, :]
+        best = cand[np.arange(len(cur)), np.argmin(np.einsum("rwk,rwk->rw", diff, diff), axis=1)]
+        if np.array_equal(best, cur):
+            break
+        cur = best
+    return cur
+
+
+def test_descent_matches_numpy_on_spectral_coordinates(figure_source, figure_permuted):
+    # the real case: refine's last step, queries from the source's embedding mapped by
+    # the identity functional map, on the target's edge graph, from random starts
+    tgt, truth = figure_permuted
+    phi_s = figure_source.spectrum(40).evecs
+    phi_t = np.ascontiguousarray(tgt.spectrum(40).evecs)
+    nbr = _neighbours(tgt)
+    rng = np.random.default_rng(0)
+    q = phi_s[rng.choice(len(phi_s), 800, replace=False)]
+    start = rng.integers(0, tgt.n_vertices, 800)
+    got = _descend(q, phi_t, nbr, start)
+    np.testing.assert_array_equal(got, _descend_numpy(q, phi_t, nbr, start))
+    # local minima: no neighbour is closer
+    d_here = np.linalg.norm(phi_t[got] - q, axis=1)
+    d_nb = np.linalg.norm(phi_t[nbr[got]] - q[:, None, :], axis=2).min(axis=1)
+    assert np.all(d_here <= d_nb)
+    assert not np.array_equal(got, start)  # it did walk
+    np.testing.assert_array_equal(got, _core.l2_descend(q, phi_t, nbr, start, threads=1))
+    np.testing.assert_array_equal(got, _core.l2_descend(q, phi_t, nbr, start, threads=3))
+
+
+def test_descent_rejects_bad_input():
+    x = np.zeros((4, 2))
+    nbr = np.repeat(np.arange(4)[:, None], 2, axis=1)
+    with pytest.raises(
+        ValueError, match=r"`nbr` must have one row per data row \(4\), got shape \(3, 2\)"
+    ):
+        _core.l2_descend(x, x, nbr[:3], np.zeros(4, dtype=np.int64))
+    with pytest.raises(ValueError, match="`nbr` holds id 9, outside 0..4"):
+        bad = nbr.copy()
+        bad[2, 1] = 9
+        _core.l2_descend(x, x, bad, np.zeros(4, dtype=np.int64))
+    with pytest.raises(ValueError, match="`start` holds id -2, outside 0..4"):
+        _core.l2_descend(x, x, nbr, np.array([0, 1, -2, 3]))
+    with pytest.raises(ValueError, match=r"`start` must be a C-contiguous int64 numpy array"):
+        _core.l2_descend(x, x, nbr, np.zeros(4))
+    assert _descend(np.zeros((0, 2)), x, nbr, np.zeros(0, dtype=np.int64)).shape == (0,)

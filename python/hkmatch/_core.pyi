@@ -44,6 +44,19 @@ def l2_nearest(
     (exact up to near-ties within single-precision rounding of more than four rows).
     """
 
+def l2_descend(
+    query: NDArray[np.float64],
+    data: NDArray[np.float64],
+    nbr: NDArray[np.int64],
+    start: NDArray[np.int64],
+    threads: int | None = None,
+) -> NDArray[np.int64]:
+    """Greedy descent from ``start`` (n,) on the graph ``nbr`` (m, w) towards the nearest row.
+
+    Each query moves to the closest of ``nbr[cur]`` while strictly closer (ties to the
+    earlier id in the row); returns where each stopped.
+    """
+
 def heat_kernel_map(
     evecs: NDArray[np.float64],
     evals: NDArray[np.float64],

@@ -89,26 +89,19 @@ def _descend(query: np.ndarray, data: np.ndarray, nbr: np.ndarray, start: np.nda
     ``nbr`` is ``(n_t, d)`` int64: the neighbours of every target vertex, padded with
     the vertex itself.  Each query moves from ``start`` to its closest neighbour while
     that is closer; at the last ``k`` the embedding varies slowly on the scale of an
-    edge, so this finds the nearest neighbour that a full search finds, locally.
+    edge, so this finds the nearest neighbour that a full search finds, locally.  The
+    Rust core's ``l2_descend`` (queries in parallel on the thread budget of the
+    enclosing ``match(threads=...)``).
     """
-    cur = start.copy()
-    active = np.arange(query.shape[0])
-    chunk = max(1, (1 << 24) // (nbr.shape[1] * data.shape[1]))
-    for _ in range(10_000):
-        if active.size == 0:
-            break
-        moved = []
-        for a in range(0, active.size, chunk):
-            rows = active[a : a + chunk]
-            cand = nbr[cur[rows]]  # (r, d)
-            diff = data[cand] - query[rows, None, :]
-            best = np.argmin(np.einsum("rdk,rdk->rd", diff, diff), axis=1)
-            new = cand[np.arange(rows.size), best]
-            change = new != cur[rows]
-            cur[rows] = new
-            moved.append(rows[change])
-        active = np.concatenate(moved)
-    return cur
+    if query.shape[0] == 0:
+        return np.zeros(0, dtype=np.int64)
+    return _core.l2_descend(
+        np.ascontiguousarray(query, dtype=np.float64),
+        np.ascontiguousarray(data, dtype=np.float64),
+        np.ascontiguousarray(nbr, dtype=np.int64),
+        np.ascontiguousarray(start, dtype=np.int64),
+        threads=_threads.current(),
+    )
 
 
 def _from_samples(

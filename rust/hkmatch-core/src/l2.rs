@@ -141,6 +141,75 @@ pub fn l2_nearest(
     })
 }
 
+/// Steps after which a descent stops even if it could still move (a safeguard: every
+/// step strictly decreases the distance, so a descent always ends on its own).
+const MAX_STEPS: usize = 10_000;
+
+/// Greedy descent on a graph towards the Euclidean nearest row of `data`.
+///
+/// Every query `i` starts at row `start[i]` and moves to the closest of the rows
+/// `nbr[cur]` (a row of `width` ids, conventionally `cur` itself first and padded
+/// with it) while that is strictly closer than where it is; ties go to the
+/// earlier id in the row. Returns the row where each descent stopped: a local
+/// minimum of the distance on the graph. Queries run in parallel; the result
+/// does not depend on the number of threads.
+pub fn l2_descend(
+    query: &[f64],
+    data: &[f64],
+    d: usize,
+    nbr: &[i64],
+    width: usize,
+    start: &[i64],
+    threads: Option<usize>,
+) -> Result<Vec<i64>> {
+    let n = check_points("query", query, d)?;
+    let m = check_points("data", data, d)?;
+    if width == 0 || nbr.len() != m * width {
+        return Err(invalid(
+            "nbr",
+            format!("must have one row of at least one id per data row ({m}), got {} ids in rows of {width}", nbr.len()),
+        ));
+    }
+    if let Some(&bad) = nbr.iter().find(|&&j| j < 0 || j as usize >= m) {
+        return Err(invalid("nbr", format!("holds id {bad}, outside 0..{m}")));
+    }
+    if start.len() != n {
+        return Err(invalid(
+            "start",
+            format!("must have one id per query ({n}), got {}", start.len()),
+        ));
+    }
+    if let Some(&bad) = start.iter().find(|&&j| j < 0 || j as usize >= m) {
+        return Err(invalid("start", format!("holds id {bad}, outside 0..{m}")));
+    }
+    crate::pool::run_in_pool(threads, || {
+        let mut out = start.to_vec();
+        out.par_iter_mut().enumerate().for_each(|(i, cur)| {
+            let q = &query[i * d..(i + 1) * d];
+            let mut at = *cur as usize;
+            for _ in 0..MAX_STEPS {
+                let row = &nbr[at * width..(at + 1) * width];
+                let mut best = row[0] as usize;
+                let mut bd = sq_dist(q, &data[best * d..(best + 1) * d]);
+                for &j in &row[1..] {
+                    let j = j as usize;
+                    let dd = sq_dist(q, &data[j * d..(j + 1) * d]);
+                    if dd < bd {
+                        bd = dd;
+                        best = j;
+                    }
+                }
+                if best == at {
+                    break;
+                }
+                at = best;
+            }
+            *cur = at as i64;
+        });
+        Ok(out)
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -184,6 +253,60 @@ mod tests {
                 assert!((dist[r] - bd).abs() <= 1e-12 * bd.max(1.0));
             }
         }
+    }
+
+    /// A path graph 0 - 1 - ... - (m-1), self first in every row.
+    fn path(m: usize) -> Vec<i64> {
+        let mut nbr = Vec::with_capacity(3 * m);
+        for i in 0..m {
+            let prev = if i > 0 { i - 1 } else { i };
+            let next = if i + 1 < m { i + 1 } else { i };
+            nbr.extend([i as i64, prev as i64, next as i64]);
+        }
+        nbr
+    }
+
+    #[test]
+    fn descent_stops_at_the_nearest_point_of_a_line() {
+        // points on a line, queried from both ends: the descent walks to the closest
+        let m = 50;
+        let data: Vec<f64> = (0..m).flat_map(|i| [i as f64, 0.0]).collect();
+        let query = vec![17.2, 1.0, 3.6, -2.0, 60.0, 0.0];
+        let start = vec![0, 49, 3];
+        for t in [Some(1), Some(2)] {
+            let got = l2_descend(&query, &data, 2, &path(m), 3, &start, t).unwrap();
+            assert_eq!(got, vec![17, 4, 49]);
+        }
+    }
+
+    #[test]
+    fn descent_stops_in_a_local_minimum_and_ties_stay() {
+        // distances along the path: 0:5 1:4 2:6 3:1 -> from 0 it stops at 1, from 2 at 3
+        let data = vec![5.0, 4.0, 6.0, 1.0];
+        let query = vec![0.0, 0.0];
+        let got = l2_descend(&query, &data, 1, &path(4), 3, &[0, 2], None).unwrap();
+        assert_eq!(got, vec![1, 3]);
+        // a neighbour exactly as close as the current row does not move it
+        let got = l2_descend(&[0.0], &[1.0, -1.0], 1, &path(2), 3, &[0], None).unwrap();
+        assert_eq!(got, vec![0]);
+    }
+
+    #[test]
+    fn descent_rejects_bad_ids_and_shapes() {
+        let data = vec![0.0, 1.0, 2.0];
+        let e = l2_descend(&[0.5], &data, 1, &[0, 1, 7], 1, &[0], None).unwrap_err();
+        assert_eq!(e.to_string(), "`nbr` holds id 7, outside 0..3");
+        let e = l2_descend(&[0.5], &data, 1, &[0, 1], 1, &[0], None).unwrap_err();
+        assert!(e
+            .to_string()
+            .contains("one row of at least one id per data row (3)"));
+        let e = l2_descend(&[0.5], &data, 1, &path(3), 3, &[-1], None).unwrap_err();
+        assert_eq!(e.to_string(), "`start` holds id -1, outside 0..3");
+        let e = l2_descend(&[0.5], &data, 1, &path(3), 3, &[0, 1], None).unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            "`start` must have one id per query (1), got 2"
+        );
     }
 
     #[test]

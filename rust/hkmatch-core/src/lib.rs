@@ -15,6 +15,6 @@ pub mod pool;
 pub use error::{CoreError, Result};
 pub use geodesic::{pair_geodesic, EdgeGraph};
 pub use hkm::{heat_kernel_map, landmark_energies, propagate, Spectrum};
-pub use l2::l2_nearest;
+pub use l2::{l2_descend, l2_nearest};
 pub use linf::{linf_nearest, LinfTree};
 pub use pool::check_threads;

@@ -224,6 +224,54 @@ fn l2_nearest<'py>(
     Ok((PyArray1::from_vec(py, idx), PyArray1::from_vec(py, dist)))
 }
 
+/// Greedy descent on a graph towards the Euclidean nearest row of ``data``.
+///
+/// Every query starts at ``start[i]`` and moves to the closest row among
+/// ``nbr[cur]`` while that is strictly closer (ties to the earlier id in the row).
+///
+/// Parameters
+/// ----------
+/// query : (n, d) float64
+/// data : (m, d) float64
+/// nbr : (m, w) int64
+///     Graph neighbours of every data row (conventionally itself first, padded with itself).
+/// start : (n,) int64
+///     Row each descent starts from.
+/// threads : int, optional
+///
+/// Returns
+/// -------
+/// (n,) int64
+///     Where each descent stopped (a local minimum of the distance on the graph).
+#[pyfunction]
+#[pyo3(signature = (query, data, nbr, start, threads=None))]
+fn l2_descend<'py>(
+    py: Python<'py>,
+    query: &Bound<'py, PyAny>,
+    data: &Bound<'py, PyAny>,
+    nbr: &Bound<'py, PyAny>,
+    start: &Bound<'py, PyAny>,
+    threads: Option<i64>,
+) -> PyResult<Bound<'py, PyArray1<i64>>> {
+    let threads = core::check_threads(threads).py()?;
+    let (q, x, d) = query_and_data(query, data)?;
+    let nb = array::<i64>(nbr, "nbr", 2, "(m, w)")?;
+    let st = array::<i64>(start, "start", 1, "(n,)")?;
+    if nb.shape()[0] != x.shape()[0] {
+        return Err(PyValueError::new_err(format!(
+            "`nbr` must have one row per data row ({}), got shape {}",
+            x.shape()[0],
+            shape_str(nb.shape())
+        )));
+    }
+    let width = nb.shape()[1];
+    let (qs, xs, ns, ss) = (slice(&q), slice(&x), slice(&nb), slice(&st));
+    let out = py
+        .detach(|| core::l2_descend(qs, xs, d, ns, width, ss, threads))
+        .py()?;
+    Ok(PyArray1::from_vec(py, out))
+}
+
 /// Heat-kernel map of a shape from landmark vertices.
 ///
 /// Parameters
@@ -457,6 +505,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     m.add_function(wrap_pyfunction!(linf_nearest, m)?)?;
     m.add_function(wrap_pyfunction!(l2_nearest, m)?)?;
+    m.add_function(wrap_pyfunction!(l2_descend, m)?)?;
     m.add_function(wrap_pyfunction!(heat_kernel_map, m)?)?;
     m.add_function(wrap_pyfunction!(landmark_energies, m)?)?;
     m.add_function(wrap_pyfunction!(propagate, m)?)?;
