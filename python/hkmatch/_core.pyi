@@ -12,6 +12,7 @@ from numpy.typing import NDArray
 __all__ = [
     "__version__",
     "heat_kernel_map",
+    "l2_descend",
     "l2_nearest",
     "landmark_energies",
     "linf_nearest",
