@@ -1,4 +1,4 @@
-"""The flip and part-swap choice: its curvature descriptor and its scale."""
+"""The flip and part-swap choice: its curvature descriptor, its scale and its integral."""
 
 from __future__ import annotations
 
@@ -7,7 +7,12 @@ import scipy.sparse.linalg as spla
 import trimesh
 from conftest import bumpy_sphere, icosphere
 from hkmatch import Shape
-from hkmatch.choice import CURVATURE_TIME, curvature_time, mean_curvature
+from hkmatch.choice import (
+    CURVATURE_TIME,
+    CurvatureTest,
+    curvature_time,
+    mean_curvature,
+)
 from hkmatch.shape import outward_normals
 
 
@@ -60,3 +65,51 @@ def test_curvature_scale_does_not_depend_on_the_resolution():
 
     assert rel(a, b) < 0.25
     assert rel(mean_curvature(S, 0.0), mean_curvature(S4, 0.0)[:n]) > 1.0
+
+
+def _by_direction(src: Shape, tgt: Shape) -> np.ndarray:
+    """Map every vertex of one bumpy sphere to the target vertex in the nearest direction."""
+    from scipy.spatial import cKDTree
+
+    def unit(V: np.ndarray) -> np.ndarray:
+        P = V - V.mean(axis=0)
+        return P / np.linalg.norm(P, axis=1, keepdims=True)
+
+    return cKDTree(unit(tgt.V)).query(unit(src.V))[1].astype(np.int64)
+
+
+def test_curvature_error_is_the_area_integral():
+    # oracle: the lumped-area weighted integral over every vertex, in numpy
+    S = Shape(*bumpy_sphere([[1, 0, 0], [0, 1, 0]], [0.5, 0.3], subdivisions=4, width=0.5))
+    T = Shape(*bumpy_sphere([[1, 0, 0], [0, 0, 1]], [0.4, 0.3], subdivisions=4, width=0.5))
+    sp_s = S.spectrum(40)
+    image = _by_direction(S, T)
+    t = curvature_time(sp_s)
+    hs, ht = mean_curvature(S, t), mean_curvature(T, t)
+    m = S.laplacian()[1].diagonal()
+    w = m / m.sum()
+    want = float(w @ np.abs(hs - ht[image]) / (w @ np.abs(hs - w @ hs)))
+    exact = CurvatureTest(S, T, sp_s)
+    assert exact.points.size == S.n_vertices  # fewer vertices than CURVATURE_SAMPLES
+    assert abs(exact.score(image) - want) < 1e-12 * want
+    assert want > 0.1  # the bumps differ: a real error, not round-off
+    # a quarter of the vertices, spread over the surface, estimate the same integral
+    quarter = CurvatureTest(S, T, sp_s, n_samples=S.n_vertices // 4)
+    assert quarter.points.size == S.n_vertices // 4
+    assert abs(quarter.score(image) / want - 1) < 0.05
+    # the right map of a shape onto itself has no error
+    assert CurvatureTest(S, S, sp_s).score(np.arange(S.n_vertices)) < 1e-12
+
+
+def test_curvature_error_does_not_depend_on_the_resolution():
+    # the same map between the same two surfaces, at 1x and at 4x the vertices
+    Vs, Fs = bumpy_sphere([[1, 0, 0], [0, 1, 0]], [0.5, 0.3], width=0.5)
+    Vt, Ft = bumpy_sphere([[1, 0, 0], [0, 0, 1]], [0.4, 0.3], width=0.5)
+    errors = []
+    for sub in (False, True):
+        if sub:
+            (Vs, Fs), (Vt, Ft) = trimesh.remesh.subdivide(Vs, Fs), trimesh.remesh.subdivide(Vt, Ft)
+        S, T = Shape(Vs, Fs), Shape(Vt, Ft)
+        errors.append(CurvatureTest(S, T, S.spectrum(40)).score(_by_direction(S, T)))
+    # measured: 1.4 % apart
+    assert abs(errors[1] / errors[0] - 1) < 0.05, errors

@@ -8,9 +8,11 @@ kernel at the resolved scales does not see:
 
 - the orientation test (:class:`OrientationTest`): +1 for a map that preserves the
   surface orientation, -1 for a mirror image, near 0 for part swaps;
-- the mean-curvature error (:func:`mean_curvature`): how well the map carries the
-  shape of a face, of toes and of thumbs over; a front/back-turned body preserves
-  orientation but not that.
+- the mean-curvature error (:class:`CurvatureTest`, :func:`mean_curvature`): how
+  well the map carries the shape of a face, of toes and of thumbs over, as an area
+  integral over the source (the same at every resolution); a front/back-turned
+  body preserves orientation but not that.
+
 
 Beside the landmark sets the pool holds one landmark-free candidate: the
 orientation-aware functional map that carries the shapes' wave kernel signatures
@@ -31,10 +33,18 @@ from scipy.spatial import cKDTree
 
 from . import fmap
 from .propagation import Problem, pointwise
-from .refine import read_rows, refine_map
+from .refine import _subsample, read_rows, refine_map
 from .shape import Shape, Spectrum, outward_normals
 
-__all__ = ["Candidate", "Choice", "OrientationTest", "choose", "evaluate_pool", "mean_curvature"]
+__all__ = [
+    "Candidate",
+    "Choice",
+    "CurvatureTest",
+    "OrientationTest",
+    "choose",
+    "evaluate_pool",
+    "mean_curvature",
+]
 
 #: how far apart (in units of sqrt(target area)) two solutions' images must lie
 #: on average to count as clearly different solutions for ``runner_up_ratio``
@@ -52,6 +62,11 @@ CURVATURE_OVERRIDE = 0.5
 QUALITY_RESOLUTION = 0.05
 #: diffusion time of the compared curvature, in units of 1 / λ_k (see curvature_time)
 CURVATURE_TIME = 2.0
+#: source vertices (at most; spread over the surface, weighted by their area) on which
+#: the curvature error is integrated: its sampling error, about 1 / sqrt(n) of the
+#: error's spread, stays near 1 %, below the 3-6 % margins between part swaps, at any
+#: resolution
+CURVATURE_SAMPLES = 8192
 
 
 def _fps(points: np.ndarray, n: int, start: int = 0) -> np.ndarray:
@@ -165,6 +180,32 @@ def mean_curvature(shape: Shape, t: float = 0.0) -> np.ndarray:
     return shape._derived[key]  # type: ignore[no-any-return]
 
 
+class CurvatureTest:
+    """Relative error of the mean curvature that a map carries over, as an area integral.
+
+    ``∫ |H_s(x) − H_t(T(x))| dA / ∫ |H_s − mean H_s| dA`` over the source, with the
+    curvatures of :func:`mean_curvature` smoothed for :func:`curvature_time`, estimated
+    on ``points``: up to ``n_samples`` referenced source vertices spread over the
+    surface (every vertex when there are fewer), each weighted by its lumped area.
+    """
+
+    def __init__(
+        self, src: Shape, tgt: Shape, spectrum: Spectrum, n_samples: int = CURVATURE_SAMPLES
+    ) -> None:
+        self.points = _subsample(src.V, np.flatnonzero(src.referenced), n_samples)
+        t = curvature_time(spectrum)
+        self.c_src = mean_curvature(src, t)[self.points]
+        self.c_tgt = mean_curvature(tgt, t)
+        w = src.laplacian()[1].diagonal()[self.points]
+        total = float(w.sum())
+        self.w = w / total if total > 0 else np.full(w.size, 1.0 / max(w.size, 1))
+        self.scale = float(self.w @ np.abs(self.c_src - self.w @ self.c_src)) or 1.0
+
+    def score(self, image: np.ndarray) -> float:
+        """The relative error of a vertex map (``image`` indexed by source vertex id)."""
+        return float(self.w @ np.abs(self.c_src - self.c_tgt[image[self.points]])) / self.scale
+
+
 class Candidate:
     """One solution of the pool: its functional map, coarse refinement and scores.
 
@@ -195,21 +236,19 @@ def evaluate_pool(
     *,
     orientation: int,
     descriptors: bool = False,
+    curvature: CurvatureTest | None = None,
 ) -> list[Candidate]:
     """Fit, coarsely refine and score every landmark set of ``pool``.
 
     Each set's orientation-aware functional map (:func:`hkmatch.fmap.fit`) gives a
     vertex map, refined by ZoomOut on ``POOL_REFINE_VERTICES`` samples; it is scored
     by its orientation and by the relative error of the mean curvature it carries
-    over (:func:`mean_curvature`) at the orientation test's vertices.  With
+    over (``curvature``, default a :class:`CurvatureTest` of the pair).  With
     ``descriptors`` (and an orientation term), the landmark-free candidate fitted
     to the wave kernel signatures comes last, with index -1.
     """
-    need = np.union1d(orient.query, sets[pool].reshape(-1, 2)[:, 0])
-    t_curv = curvature_time(pb.ss)
-    c_src = mean_curvature(pb.src, t_curv)[need]
-    c_tgt = mean_curvature(pb.tgt, t_curv)
-    c_scale = float(np.mean(np.abs(c_src - c_src.mean()))) or 1.0
+    curv = CurvatureTest(pb.src, pb.tgt, pb.ss) if curvature is None else curvature
+    need = np.union1d(np.union1d(orient.query, curv.points), sets[pool].reshape(-1, 2)[:, 0])
     t_desc = fmap.descriptor_times(pb.times)
     # the coarse refinement reads the initial map on its samples only (every iteration
     # but the last; the last starts from the samples' images): map just those
@@ -235,7 +274,7 @@ def evaluate_pool(
         )
         c = Candidate(r, C, ref)
         c.orientation = orient.score(ref[orient.query])
-        c.curvature_error = float(np.mean(np.abs(c_src - c_tgt[ref[need]]))) / c_scale
+        c.curvature_error = curv.score(ref)
         out.append(c)
     return out
 
@@ -274,8 +313,9 @@ def choose(
     sign = (-1 if exclude_identity else 1) if resolve_flips else 0
     # the landmark-free candidate needs the orientation term (it has no energy to
     # rank by) and is left out of symmetry(), whose self-map it would not find
+    curv = CurvatureTest(pb.src, pb.tgt, pb.ss)
     evaluated = evaluate_pool(
-        pb, sets, pool, orient, orientation=sign, descriptors=not exclude_identity
+        pb, sets, pool, orient, orientation=sign, descriptors=not exclude_identity, curvature=curv
     )
     for c in evaluated:
         if c.from_landmarks:

@@ -281,7 +281,8 @@ def match(
        averaged; the sign of ``n · (a − x) × (b − x)`` for triples of
        neighbouring cells compared between source and target, in [-1, 1]) and
        the relative error of the mean curvature ``½⟨M⁻¹ L x, n⟩`` that the map
-       carries over at those vertices, the curvature smoothed by one implicit
+       carries over, integrated over the source's area (on up to 8192 vertices
+       spread over it), the curvature smoothed by one implicit
        heat step at time ``2 / λ_k`` (the scale of a foot or a face, just below
        what the spectrum resolves).  Among the orientation-preserving ones
        (score > 0 and at least 0.7 of the pool's best, or at least half of it
