@@ -10,6 +10,7 @@ from hkmatch import Shape
 from hkmatch.choice import (
     CURVATURE_TIME,
     CurvatureTest,
+    OrientationTest,
     curvature_time,
     mean_curvature,
 )
@@ -113,3 +114,58 @@ def test_curvature_error_does_not_depend_on_the_resolution():
         errors.append(CurvatureTest(S, T, S.spectrum(40)).score(_by_direction(S, T)))
     # measured: 1.4 % apart
     assert abs(errors[1] / errors[0] - 1) < 0.05, errors
+
+
+def _tube(
+    bent: bool, n_s: int = 160, n_t: int = 24, r: float = 0.1, gap: float = 0.002, leg: float = 1.0
+) -> tuple[np.ndarray, np.ndarray]:
+    """A capped tube bent into a U whose legs nearly touch (``gap`` apart), or straight.
+
+    Same vertices and faces either way: vertex ``i`` of one is vertex ``i`` of the other.
+    """
+    R = r + gap / 2  # bend radius of the centreline
+    s = np.linspace(0.0, 2 * leg + np.pi * R, n_s)
+    c = np.stack([np.zeros(n_s), s, np.zeros(n_s)], axis=1)
+    tng = np.tile([0.0, 1.0, 0.0], (n_s, 1))
+    if bent:
+        for i, si in enumerate(s):
+            a = float(np.clip((si - leg) / R, 0.0, np.pi))  # angle along the bend
+            if si <= leg:
+                c[i] = (-R, si, 0)
+            elif a < np.pi:
+                c[i], tng[i] = (-R * np.cos(a), leg + R * np.sin(a), 0), (np.sin(a), np.cos(a), 0)
+            else:
+                c[i], tng[i] = (R, leg - (si - leg - np.pi * R), 0), (0, -1, 0)
+    z = np.array([0.0, 0.0, 1.0])
+    th = np.linspace(0, 2 * np.pi, n_t, endpoint=False)
+    rings = []
+    for i in range(n_s):
+        u = np.cross(tng[i], z)
+        u /= np.linalg.norm(u)
+        rings.append(c[i] + r * (np.cos(th)[:, None] * u + np.sin(th)[:, None] * z))
+    V = np.vstack(rings + [c[:1], c[-1:]])
+    i, j = np.meshgrid(np.arange(n_s - 1), np.arange(n_t), indexing="ij")
+    a, b = (i * n_t + j).ravel(), (i * n_t + (j + 1) % n_t).ravel()
+    F = [np.stack([a, b, b + n_t], 1), np.stack([a, b + n_t, a + n_t], 1)]
+    p0, p1, last = len(V) - 2, len(V) - 1, (n_s - 1) * n_t
+    jj = np.arange(n_t)
+    F += [np.stack([np.full(n_t, p0), (jj + 1) % n_t, jj], 1)]
+    F += [np.stack([np.full(n_t, p1), last + jj, last + (jj + 1) % n_t], 1)]
+    return V, np.concatenate(F)
+
+
+def test_orientation_test_reads_cells_along_the_surface():
+    # the legs of the U nearly touch: cells and triples taken through space mix the
+    # two legs (measured: identity map 0.84); along the surface they do not
+    bent, straight = Shape(*_tube(True)), Shape(*_tube(False))
+    V, F = _tube(False)
+    mirrored = Shape(V * np.array([1.0, 1.0, -1.0]), F)
+    test = OrientationTest(bent, straight)
+    assert test.score(test.query) > 0.98
+    assert OrientationTest(bent, mirrored).score(test.query) < -0.98
+    # every cell's vertices are connected along the surface: no cell spans both legs
+    legs = np.sign(bent.V[test.query, 0])
+    upper = bent.V[test.query, 1] < 0.9  # below the bend
+    for c in np.unique(test.cell):
+        side = legs[(test.cell == c) & upper]
+        assert side.size == 0 or abs(side.sum()) == side.size

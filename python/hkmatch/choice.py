@@ -29,6 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
+from scipy.sparse.csgraph import dijkstra
 from scipy.spatial import cKDTree
 
 from . import fmap
@@ -82,16 +83,64 @@ def _fps(points: np.ndarray, n: int, start: int = 0) -> np.ndarray:
     return chosen
 
 
+def _geodesic_cells(shape: Shape, centres: np.ndarray) -> np.ndarray:
+    """Cell of every vertex: its nearest centre along the surface (edge-graph Dijkstra).
+
+    Vertices that no centre reaches (a component without one) take the nearest centre
+    in 3-D.
+    """
+    V = shape.V_normalized
+    A = shape.adjacency().tocoo()
+    w = np.linalg.norm(V[A.row] - V[A.col], axis=1)
+    # zero-length edges (coincident vertices) still connect: csgraph drops explicit zeros
+    G = sp.csr_matrix((np.maximum(w, 1e-300), (A.row, A.col)), shape=A.shape)
+    _, _, src = dijkstra(G, indices=centres, min_only=True, return_predecessors=True)
+    pos = np.full(shape.n_vertices, -1, dtype=np.int64)
+    pos[centres] = np.arange(len(centres))
+    label = np.where(src >= 0, pos[np.maximum(src, 0)], -1)
+    lost = label < 0
+    if lost.any():
+        label[lost] = cKDTree(V[centres]).query(V[lost])[1]
+    return label
+
+
+def _adjacent_cells(shape: Shape, cell: np.ndarray, centres: np.ndarray, n: int) -> np.ndarray:
+    """``(n_cells, n)``: for every cell the ``n`` cells sharing an edge with it, nearest first.
+
+    A cell with fewer adjacent cells (a small component) is padded with the nearest
+    other centres in 3-D.
+    """
+    nc = len(centres)
+    n = min(n, nc - 1)
+    A = shape.adjacency().tocoo()
+    a, b = cell[A.row], cell[A.col]
+    keep = a != b
+    adj = sp.csr_matrix((np.ones(int(keep.sum())), (a[keep], b[keep])), shape=(nc, nc))
+    adj.sum_duplicates()
+    _, near = cKDTree(centres).query(centres, k=min(nc, 2 * n + 1))
+    near = np.atleast_2d(near)[:, 1:]
+    out = np.empty((nc, n), dtype=np.int64)
+    for c in range(nc):
+        nbrs = adj.indices[adj.indptr[c] : adj.indptr[c + 1]]
+        d = np.linalg.norm(centres[nbrs] - centres[c], axis=1)
+        pick = list(nbrs[np.argsort(d, kind="stable")][:n])
+        pick += [int(j) for j in near[c] if j not in pick][: n - len(pick)]
+        out[c] = pick
+    return out
+
+
 class OrientationTest:
     """Coarse-scale orientation test of a map.
 
-    The source is cut into ``n_cells`` cells around farthest-point samples; a
+    The source is cut into ``n_cells`` cells around farthest-point samples (each
+    vertex in the cell of its nearest sample along the surface); a
     map is evaluated on up to ``per_cell`` vertices of every cell and each cell
     is represented by the mean position and mean normal of its images, which
     averages out the vertex-level noise of a heat-kernel map.  For triples of
-    neighbouring cells the sign of ``n · (a - x) × (b - x)`` on the source is
-    compared with the same on the target: +1 everywhere for an orientation
-    preserving map, -1 for a mirror image.
+    neighbouring cells (a cell and two of the cells it shares an edge with) the
+    sign of ``n · (a - x) × (b - x)`` on the source is compared with the same on
+    the target: +1 everywhere for an orientation preserving map, -1 for a mirror
+    image.
     """
 
     def __init__(
@@ -101,7 +150,11 @@ class OrientationTest:
         Vs = src.V_normalized
         centres = ids[_fps(Vs[ids], n_cells)]
         nc = len(centres)
-        _, label = cKDTree(Vs[centres]).query(Vs[ids])
+        # cells and their neighbours along the surface, not through space: where two
+        # parts touch (a hand on a thigh), a cell or a triple across the contact would
+        # compare unrelated surfaces
+        cell = _geodesic_cells(src, centres)
+        label = cell[ids]
         order = np.random.default_rng(0).permutation(len(ids))
         order = order[np.argsort(label[order], kind="stable")]
         lab = label[order]
@@ -110,9 +163,7 @@ class OrientationTest:
         self.query = np.ascontiguousarray(ids[order[keep]])
         self.cell = lab[keep]
         self.counts = np.bincount(self.cell, minlength=nc).astype(np.float64)
-        kk = min(n_neighbors + 1, nc)
-        _, nb = cKDTree(Vs[centres]).query(Vs[centres], k=kk)
-        nb = np.atleast_2d(nb)[:, 1:]
+        nb = _adjacent_cells(src, cell, Vs[centres], n_neighbors)
         ii, jj = np.triu_indices(nb.shape[1], 1)
         self.x = np.repeat(np.arange(nc), len(ii))
         self.a = nb[:, ii].ravel()
