@@ -277,8 +277,8 @@ def match(
        same fit with the wave kernel signatures of the shapes as descriptors
        (:func:`hkmatch.fmap.wave_kernel_signature`).  Each is converted to a vertex map, coarsely
        refined (ZoomOut on 1000 samples) and scored: the orientation test (100
-       farthest-point cells of the source, 16 vertices each, their images
-       averaged; the sign of ``n · (a − x) × (b − x)`` for triples of
+       farthest-point cells of the source cut along its surface, 16 vertices
+       each, their images averaged; the sign of ``n · (a − x) × (b − x)`` for triples of
        neighbouring cells compared between source and target, in [-1, 1]) and
        the relative error of the mean curvature ``½⟨M⁻¹ L x, n⟩`` that the map
        carries over, integrated over the source's area (on up to 8192 vertices
