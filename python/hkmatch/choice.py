@@ -13,7 +13,6 @@ kernel at the resolved scales does not see:
   integral over the source (the same at every resolution); a front/back-turned
   body preserves orientation but not that.
 
-
 Beside the landmark sets the pool holds one landmark-free candidate: the
 orientation-aware functional map that carries the shapes' wave kernel signatures
 (:func:`hkmatch.fmap.wave_kernel_signature`) onto each other.  It fails in other
@@ -287,19 +286,19 @@ def evaluate_pool(
     *,
     orientation: int,
     descriptors: bool = False,
-    curvature: CurvatureTest | None = None,
 ) -> list[Candidate]:
     """Fit, coarsely refine and score every landmark set of ``pool``.
 
     Each set's orientation-aware functional map (:func:`hkmatch.fmap.fit`) gives a
     vertex map, refined by ZoomOut on ``POOL_REFINE_VERTICES`` samples; it is scored
     by its orientation and by the relative error of the mean curvature it carries
-    over (``curvature``, default a :class:`CurvatureTest` of the pair).  With
+    over (:class:`CurvatureTest`).  With
     ``descriptors`` (and an orientation term), the landmark-free candidate fitted
     to the wave kernel signatures comes last, with index -1.
     """
-    curv = CurvatureTest(pb.src, pb.tgt, pb.ss) if curvature is None else curvature
-    need = np.union1d(np.union1d(orient.query, curv.points), sets[pool].reshape(-1, 2)[:, 0])
+    curv = CurvatureTest(pb.src, pb.tgt, pb.ss)
+    # the vertices whose refined images are read: the two tests'
+    need = np.union1d(orient.query, curv.points)
     t_desc = fmap.descriptor_times(pb.times)
     # the coarse refinement reads the initial map on its samples only (every iteration
     # but the last; the last starts from the samples' images): map just those
@@ -364,9 +363,8 @@ def choose(
     sign = (-1 if exclude_identity else 1) if resolve_flips else 0
     # the landmark-free candidate needs the orientation term (it has no energy to
     # rank by) and is left out of symmetry(), whose self-map it would not find
-    curv = CurvatureTest(pb.src, pb.tgt, pb.ss)
     evaluated = evaluate_pool(
-        pb, sets, pool, orient, orientation=sign, descriptors=not exclude_identity, curvature=curv
+        pb, sets, pool, orient, orientation=sign, descriptors=not exclude_identity
     )
     for c in evaluated:
         if c.from_landmarks:
