@@ -14,7 +14,7 @@ kernel map ``t_j k_{t_j}(p, ·)`` at the default times (5 random ``p``; max abs 
 vertices and times, relative to its max), the solver's own error estimate, its
 levels and steps, and whether it fell back to the exact solve.
 
-    python benchmarks/bench_eigen.py [--n 100000 500000] [--k 100] [--repeat 1]
+    python benchmarks/bench_eigen.py [--n 100000 500000] [--k 100] [--repeat 1] [--threads T]
 
 Run it with one BLAS thread (OPENBLAS_NUM_THREADS=1 ...) on a machine as quiet as
 you can get; the ratio is measured in one run, the seconds are not comparable
@@ -41,6 +41,13 @@ def main() -> None:
     ap.add_argument("--k", type=int, default=100)
     ap.add_argument("--repeat", type=int, default=1, help="timed runs of each solver (median)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="thread budget of the fast spectrum (default: all cores; the exact eigsh "
+        "uses what OPENBLAS_NUM_THREADS allows)",
+    )
     args = ap.parse_args()
 
     import hkmatch
@@ -68,7 +75,7 @@ def main() -> None:
             with warnings.catch_warnings(record=True) as caught:
                 warnings.simplefilter("always", ShapeWarning)
                 t0 = time.perf_counter()
-                spec = shape.spectrum(args.k, solver="fast")
+                spec = shape.spectrum(args.k, solver="fast", threads=args.threads)
                 t_fast.append(time.perf_counter() - t0)
             print(f"n={nv} fast {t_fast[-1]:.2f}s", file=sys.stderr, flush=True)
         order = np.argsort(we)

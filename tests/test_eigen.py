@@ -175,3 +175,109 @@ def test_auto_uses_exact_on_small_meshes(monkeypatch):
     monkeypatch.setenv("HKMATCH_EIGENSOLVER", "fast")
     assert hkmatch.Shape(V, F)._resolve_solver(None) == "fast"
     assert hkmatch.Shape(V, F, eigensolver="exact")._resolve_solver(None) == "exact"
+
+
+# -- the Rust core's sparse Cholesky and block products (fast paths; scipy is the oracle)
+def _spd(n: int = 400, seed: int = 0):
+    import scipy.sparse as sp
+
+    V, F = _grid(20, n // 20, jitter=0.2, seed=seed)
+    L, M = hkmatch.Shape(V, F).laplacian()
+    return sp.csc_matrix(L + 0.05 * M), M.diagonal().copy()
+
+
+def _factor(A):
+    from hkmatch import _core
+
+    return _core.Cholesky(A.indptr.astype(np.int64), A.indices.astype(np.int64), A.data)
+
+
+def test_cholesky_block_solve_matches_scipy_for_any_thread_count():
+    import scipy.sparse.linalg as spla
+
+    A, _ = _spd()
+    f = _factor(A)
+    B = np.asfortranarray(np.random.default_rng(0).standard_normal((A.shape[0], 97)))
+    want = spla.spsolve(A, B)
+    got = {}
+    for threads in (1, 3):
+        X = B.copy(order="F")
+        f.solve_in_place(X.T, threads=threads)
+        got[threads] = X
+        np.testing.assert_allclose(X, want, rtol=0, atol=1e-10 * np.abs(want).max())
+    assert got[1].tobytes() == got[3].tobytes()
+    assert f.n == A.shape[0] and f.factor_len >= A.nnz // 2
+
+
+def test_fused_filter_step_and_sparse_product_match_numpy():
+    import scipy.sparse.linalg as spla
+    from hkmatch import _core
+
+    A, mass = _spd(seed=1)
+    f = _factor(A)
+    rng = np.random.default_rng(1)
+    Y1 = np.asfortranarray(rng.standard_normal((A.shape[0], 45)))
+    Y0 = np.asfortranarray(rng.standard_normal((A.shape[0], 45)))
+    out = np.empty_like(Y1, order="F")
+    f.filter_step(mass, Y1.T, Y0.T, out.T, 2.5, -2.0, -1.0)
+    want = 2.5 * spla.spsolve(A, mass[:, None] * Y1) - 2.0 * Y1 - Y0
+    np.testing.assert_allclose(out, want, rtol=0, atol=1e-10 * np.abs(want).max())
+    f.filter_step(mass, Y1.T, None, out.T, 1.0, -1.0, 0.0)
+    np.testing.assert_allclose(out, spla.spsolve(A, mass[:, None] * Y1) - Y1, atol=1e-10)
+    # the sparse product of the Rayleigh-Ritz step
+    C = A.tocsr()
+    P = np.empty_like(Y1, order="F")
+    _core.csr_matmul(
+        C.indptr.astype(np.int64), C.indices.astype(np.int64), C.data, C.shape[1], Y1.T, P.T
+    )
+    np.testing.assert_allclose(P, C @ Y1, rtol=0, atol=1e-12 * np.abs(C @ Y1).max())
+    np.testing.assert_array_equal(_eigen._spmm(C, Y1), P)
+
+
+def test_cholesky_rejects_bad_input_with_messages():
+    import scipy.sparse as sp
+
+    A, _ = _spd()
+    with pytest.raises(ValueError, match="not positive definite"):
+        _factor(sp.csc_matrix(A - 10.0 * sp.identity(A.shape[0])))
+    with pytest.raises(ValueError, match="strictly increasing"):
+        from hkmatch import _core
+
+        idx = A.indices.astype(np.int64).copy()
+        idx[[0, 1]] = idx[[1, 0]]
+        _core.Cholesky(A.indptr.astype(np.int64), idx, A.data)
+    bad = A.copy()
+    bad.data[3] = np.nan
+    with pytest.raises(ValueError, match="finite"):
+        _factor(bad)
+    f = _factor(A)
+    with pytest.raises(ValueError, match=rf"shape \(r, {A.shape[0]}\)"):
+        f.solve_in_place(np.zeros((A.shape[0], 3)))  # not transposed
+    with pytest.raises(ValueError, match="writeable C-contiguous"):
+        f.solve_in_place(np.zeros((3, A.shape[0]), order="F"))
+    with pytest.raises(ValueError, match="threads"):
+        f.solve_in_place(np.zeros((3, A.shape[0])), threads=0)
+
+
+def test_fast_solver_leaves_numpys_huge_page_setting_as_it_was():
+    try:
+        from numpy._core import multiarray as ma
+    except ImportError:  # numpy < 2
+        from numpy.core import multiarray as ma
+    before = ma._get_madvise_hugepage()
+    seen = []
+    real = _eigen._rayleigh_ritz
+
+    def spy(*args):
+        seen.append(ma._get_madvise_hugepage())
+        return real(*args)
+
+    V, F = _grid(50, 40)
+    L, M = hkmatch.Shape(V, F).laplacian()
+    _eigen._rayleigh_ritz, saved = spy, _eigen._rayleigh_ritz
+    try:
+        _eigen.fast_eigensolve(L, M.diagonal(), K)
+    finally:
+        _eigen._rayleigh_ritz = saved
+    assert seen and not any(seen)
+    assert ma._get_madvise_hugepage() == before

@@ -383,7 +383,7 @@ def test_spectrum_memory_cache_and_smaller_k(sphere3):
 
 # -- disk cache ----------------------------------------------------------------------
 def _forbid_compute(monkeypatch):
-    def boom(self, k, *args):
+    def boom(self, k, *args, **kwargs):
         raise AssertionError("the spectrum was recomputed")
 
     monkeypatch.setattr(Shape, "_compute_spectrum", boom)

@@ -6,11 +6,15 @@ All array arguments must be C-contiguous numpy arrays of the stated dtype
 ``n >= 1`` threads. Results do not depend on the number of threads.
 """
 
+from typing import final
+
 import numpy as np
 from numpy.typing import NDArray
 
 __all__ = [
+    "Cholesky",
     "__version__",
+    "csr_matmul",
     "heat_kernel_map",
     "l2_descend",
     "l2_nearest",
@@ -113,3 +117,51 @@ def pair_geodesic(
     threads: int | None = None,
 ) -> NDArray[np.float64]:
     """Edge-graph shortest-path distance from ``sources[r]`` to ``targets[r]`` (inf if none)."""
+
+@final
+class Cholesky:
+    """Sparse Cholesky factor of a symmetric positive definite matrix (supernodal, AMD).
+
+    Built from the compressed sparse column arrays ``indptr`` (n + 1,), ``indices``
+    (nnz,) int64 (strictly increasing within a column) and ``data`` (nnz,) float64;
+    only the lower triangle is read. ``ValueError`` for malformed or non-finite input
+    and for a matrix that is not positive definite.
+    """
+
+    def __new__(
+        cls, indptr: NDArray[np.int64], indices: NDArray[np.int64], data: NDArray[np.float64]
+    ) -> Cholesky: ...
+    @property
+    def n(self) -> int:
+        """Order of the matrix."""
+    @property
+    def factor_len(self) -> int:
+        """Stored values of the factor (float64 words)."""
+    def solve_in_place(self, b: NDArray[np.float64], threads: int | None = None) -> None:
+        """Overwrite each row of ``b`` (r, n), writeable and C-contiguous, with ``A⁻¹`` of it."""
+    def filter_step(
+        self,
+        mass: NDArray[np.float64],
+        y1: NDArray[np.float64],
+        y0: NDArray[np.float64] | None,
+        out: NDArray[np.float64],
+        a: float,
+        b: float,
+        c: float,
+        threads: int | None = None,
+    ) -> None:
+        """``out = a · A⁻¹ (mass · y1) + b · y1 + c · y0`` row by row, blocks (r, n)."""
+
+def csr_matmul(
+    indptr: NDArray[np.int64],
+    indices: NDArray[np.int64],
+    data: NDArray[np.float64],
+    ncols: int,
+    y: NDArray[np.float64],
+    out: NDArray[np.float64],
+    threads: int | None = None,
+) -> None:
+    """``out = A y`` for a CSR ``A`` (nrows, ncols), blocks stored by rows.
+
+    ``y`` is (r, ncols), ``out`` (r, nrows) writeable.
+    """

@@ -34,8 +34,13 @@ max(θ, θ_1) ≤ 0.05`` so that the estimate of ``δ`` cannot hide a bad vector
 
 from __future__ import annotations
 
+import contextlib
+import functools
 import os
+import time
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
+from typing import Any, TypeVar
 
 import numpy as np
 import scipy.linalg
@@ -85,6 +90,45 @@ class NotConverged(RuntimeError):
     """The fast eigensolver did not reach its tolerance (the caller falls back)."""
 
 
+_F = TypeVar("_F", bound=Callable[..., Any])
+
+
+@contextlib.contextmanager
+def _plain_pages() -> Iterator[None]:
+    """Ask numpy not to back new arrays with transparent huge pages while inside.
+
+    numpy advises the kernel to use huge pages for large arrays. Where the kernel then
+    compacts memory synchronously (``defrag = madvise``, common on cloud VMs), paging
+    in a fresh 126 MiB block took 0.38 s instead of 0.04 s (measured on the 2-core
+    benchmark machine), more than the arithmetic of a block solve. The flag is numpy's
+    own (``_set_madvise_hugepage``); it is restored on exit.
+    """
+    try:
+        from numpy._core import multiarray as ma
+    except ImportError:  # numpy < 2
+        from numpy.core import multiarray as ma  # type: ignore[no-redef]
+    setter = getattr(ma, "_set_madvise_hugepage", None)
+    if setter is None:
+        yield
+        return
+    previous = setter(False)
+    try:
+        yield
+    finally:
+        setter(previous)
+
+
+def _without_huge_pages(func: _F) -> _F:
+    """Decorator: run ``func`` inside :func:`_plain_pages`."""
+
+    @functools.wraps(func)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        with _plain_pages():
+            return func(*args, **kwargs)
+
+    return wrapper  # type: ignore[return-value]
+
+
 @dataclass(frozen=True)
 class FastSpectrum:
     """Result of :func:`fast_eigensolve`: pairs and how well they passed the check."""
@@ -99,17 +143,50 @@ class FastSpectrum:
     levels: tuple[int, ...]
 
 
-def _cholesky(A: sp.spmatrix):  # type: ignore[no-untyped-def]
-    import cholespy  # type: ignore[import-untyped,unused-ignore]
+class _Factor:
+    """Sparse Cholesky factor of ``A`` (the Rust core's supernodal ``LLᵀ``) for block solves."""
 
-    A = sp.coo_matrix(A)
-    return cholespy.CholeskySolverD(
-        A.shape[0],
-        A.row.astype(np.int32),
-        A.col.astype(np.int32),
-        np.ascontiguousarray(A.data, dtype=np.float64),
-        cholespy.MatrixType.COO,
-    )
+    def __init__(self, A: sp.spmatrix, threads: int | None) -> None:
+        from . import _core
+
+        A = sp.csc_matrix(A, dtype=np.float64)
+        A.sum_duplicates()
+        A.sort_indices()
+        self._factor = _core.Cholesky(A.indptr.astype(np.int64), A.indices.astype(np.int64), A.data)
+        self._threads = threads
+
+    def solve(self, B: np.ndarray) -> np.ndarray:
+        """``A⁻¹ B`` for an (n, r) block, computed in place when ``B`` is Fortran-ordered."""
+        B = np.asfortranarray(B, dtype=np.float64)
+        self._factor.solve_in_place(B.T, threads=self._threads)
+        return B
+
+    def step(
+        self,
+        mass: np.ndarray,
+        Y1: np.ndarray,
+        Y0: np.ndarray | None,
+        out: np.ndarray,
+        a: float,
+        b: float,
+        c: float,
+    ) -> None:
+        """``out = a A⁻¹ diag(mass) Y1 + b Y1 + c Y0`` for Fortran-ordered (n, r) blocks."""
+        self._factor.filter_step(
+            np.ascontiguousarray(mass, dtype=np.float64),
+            np.asfortranarray(Y1).T,
+            None if Y0 is None else np.asfortranarray(Y0).T,
+            out.T,
+            a,
+            b,
+            c,
+            threads=self._threads,
+        )
+
+
+def _cholesky(A: sp.spmatrix, threads: int | None = None) -> _Factor:
+    """Factor ``A``; ValueError when it is not positive definite."""
+    return _Factor(A, threads)
 
 
 def _prolongator(L: sp.csr_matrix, mass: np.ndarray) -> sp.csr_matrix:
@@ -129,60 +206,213 @@ def _prolongator(L: sp.csr_matrix, mass: np.ndarray) -> sp.csr_matrix:
     return P
 
 
-def _rayleigh_ritz(L: sp.spmatrix, M: sp.spmatrix, Y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Ritz pairs of ``(L, M)`` on span(Y), ascending, M-orthonormal; dependent columns dropped."""
-    MY = M @ Y
-    G = Y.T @ MY
+def _spmm(
+    A: sp.spmatrix, Y: np.ndarray, out: np.ndarray | None = None, threads: int | None = None
+) -> np.ndarray:
+    """``A @ Y`` into the Fortran-ordered block ``out`` (new when None).
+
+    The blocks of the iteration are Fortran-ordered (the layout of the block solves);
+    scipy's sparse product reads them row by row and is 3-6x slower than one sparse
+    product per column, so the product runs in the Rust core, columns in parallel.
+    A diagonal ``A`` scales the rows.
+    """
+    if out is None:
+        out = np.empty((A.shape[0], Y.shape[1]), order="F")
+    if A.format == "dia" and A.offsets.tolist() == [0]:
+        np.multiply(A.data[0][: Y.shape[0], None], Y, out=out)
+        return out
+    from . import _core
+
+    A = sp.csr_matrix(A, dtype=np.float64)
+    _core.csr_matmul(
+        A.indptr.astype(np.int64),
+        A.indices.astype(np.int64),
+        A.data,
+        A.shape[1],
+        np.asfortranarray(Y).T,
+        out.T,
+        threads=threads,
+    )
+    return out
+
+
+#: columns per task of the dense block products (fixed, so the thread count never changes
+#: the arithmetic)
+_GEMM_CHUNK = 40
+
+
+def _workers(threads: int | None) -> int:
+    if threads is not None:
+        return threads
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
+def _in_chunks(
+    threads: int | None, n: int, task: Callable[[slice], None], size: int = _GEMM_CHUNK
+) -> None:
+    """Run ``task`` on the fixed chunks ``[j, j + size)`` of ``range(n)``, in parallel.
+
+    At most ``threads`` threads; numpy releases the GIL in its BLAS calls and copies
+    (one BLAS thread each here), so the chunks run in parallel; the same chunks
+    whatever the thread count.
+    """
+    chunks = [slice(j, min(j + size, n)) for j in range(0, n, size)]
+    workers = min(_workers(threads), len(chunks))
+    if workers <= 1:
+        for c in chunks:
+            task(c)
+        return
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(workers) as pool:
+        for _ in pool.map(task, chunks):
+            pass
+
+
+def _gram(A: np.ndarray, B: np.ndarray, threads: int | None) -> np.ndarray:
+    """``Aᵀ B`` for tall blocks (n, a) and (n, b), column chunks of B in parallel."""
+    out = np.empty((A.shape[1], B.shape[1]))
+
+    def task(c: slice) -> None:
+        out[:, c] = A.T @ B[:, c]
+
+    _in_chunks(threads, B.shape[1], task)
+    return out
+
+
+def _combine(Y: np.ndarray, C: np.ndarray, out: np.ndarray, threads: int | None) -> None:
+    """``out = Y C`` for a tall Fortran-ordered ``Y`` (n, m) and a small ``C`` (m, r)."""
+
+    def task(c: slice) -> None:
+        np.matmul(Y, C[:, c], out=out[:, c])
+
+    _in_chunks(threads, C.shape[1], task)
+
+
+class _Blocks:
+    """The n x width Fortran-ordered blocks of one level, allocated once.
+
+    Fresh blocks of this size (126 MiB at 100k vertices, 630 MiB at 500k) cost more
+    to page in than the arithmetic done on them, so the iteration reuses five.
+    """
+
+    def __init__(self, n: int, width: int, threads: int | None) -> None:
+        self._bufs = [np.empty((n, width), order="F") for _ in range(5)]
+        #: thread budget of the sparse products on these blocks
+        self.threads = threads
+
+    def __getitem__(self, i: int) -> np.ndarray:
+        return self._bufs[i]
+
+    def view(self, i: int, m: int) -> np.ndarray:
+        """The first ``m`` columns of block ``i`` (contiguous)."""
+        return self._bufs[i][:, :m]
+
+
+# roles of the blocks: the basis X, the filtered block Y, three temporaries
+_X, _Y, _T0, _T1, _T2 = range(5)
+
+
+def _rayleigh_ritz(
+    L: sp.spmatrix, M: sp.spmatrix, Y: np.ndarray, blocks: _Blocks
+) -> tuple[np.ndarray, np.ndarray]:
+    """Ritz pairs of ``(L, M)`` on span(Y), ascending, M-orthonormal.
+
+    Dependent columns are dropped. The Ritz vectors are written into block ``_X``
+    (Y must not live there).
+    """
+    m = Y.shape[1]
+    G = _gram(Y, _spmm(M, Y, blocks.view(_T0, m), blocks.threads), blocks.threads)
     G = (G + G.T) / 2
     d = 1.0 / np.sqrt(np.maximum(np.diag(G), np.finfo(float).tiny))
     w, U = np.linalg.eigh(d[:, None] * G * d[None, :])
     keep = w > 1e-12 * w[-1]
     W = (d[:, None] * U[:, keep]) / np.sqrt(w[keep])  # Y W is M-orthonormal
-    K = Y.T @ (L @ Y)
+    K = _gram(Y, _spmm(L, Y, blocks.view(_T0, m), blocks.threads), blocks.threads)
     K = W.T @ ((K + K.T) / 2) @ W
     theta, Z = np.linalg.eigh((K + K.T) / 2)
-    return theta, Y @ (W @ Z)
+    X = blocks.view(_X, Z.shape[1])
+    _combine(Y, W @ Z, X, blocks.threads)
+    return theta, X
 
 
 def _filter(
-    fac, M: sp.spmatrix, X: np.ndarray, cut: float, sigma: float, degree: int
+    fac, M: sp.spmatrix, X: np.ndarray, cut: float, sigma: float, degree: int, blocks: _Blocks
 ) -> np.ndarray:  # type: ignore[no-untyped-def]
-    """Chebyshev filter ``T_d`` of ``(L − σM)⁻¹M`` damping its spectrum in [0, 1/(cut − σ)]."""
-    c = 0.5 / (cut - sigma)  # centre and half-width of the damped interval
+    """Chebyshev filter ``T_d`` of ``(L − σM)⁻¹M`` damping its spectrum in [0, 1/(cut − σ)].
 
-    def op(Y: np.ndarray) -> np.ndarray:
-        B = np.ascontiguousarray(M @ Y)
-        out = np.empty_like(B)
-        fac.solve(B, out)
+    ``X`` is read only; the result is one of the temporary blocks.
+    """
+    c = 0.5 / (cut - sigma)  # centre and half-width of the damped interval
+    m = X.shape[1]
+    free = [blocks.view(_T2, m), blocks.view(_T1, m), blocks.view(_T0, m)]
+
+    def step(Y1: np.ndarray, Y0: np.ndarray | None, alpha: float, beta: float) -> np.ndarray:
+        """``alpha (L − σM)⁻¹ M Y1 + beta Y1 − Y0`` into a free block."""
+        out = free.pop()
+        if diagonal is not None:  # fused in the Rust core: scale, solve, combine
+            fac.step(diagonal, Y1, Y0, out, alpha, beta, -1.0)
+            return out
+        fac.solve(_spmm(M, Y1, out, blocks.threads))
+        out *= alpha
+        out += beta * Y1
+        if Y0 is not None:
+            out -= Y0
         return out
 
-    # e = c: T_1(x) = x / c - 1, T_{j+1} = 2 (x / c - 1) T_j - T_{j-1}; in place (n x p
-    # arrays are the memory of the solve: 600 MiB each at 500k vertices, k = 100)
-    Y0, Y1 = X, op(X)
-    Y1 *= 1.0 / c
-    Y1 -= X
+    diagonal = M.data[0] if M.format == "dia" and M.offsets.tolist() == [0] else None
+    # e = c: T_1(x) = x / c - 1, T_{j+1} = 2 (x / c - 1) T_j - T_{j-1}
+    Y0, Y1 = X, step(X, None, 1.0 / c, -1.0)
     for _ in range(degree - 1):
-        Z = op(Y1)
-        Z *= 2.0 / c
-        Z -= Y1
-        Z -= Y1
-        Z -= Y0
+        Z = step(Y1, Y0, 2.0 / c, -2.0)
+        if Y0 is not X:
+            free.append(Y0)
         Y0, Y1 = Y1, Z
-    Y1 /= np.linalg.norm(Y1, axis=0)
+    Y1 /= np.sqrt(np.einsum("ij,ij->j", Y1, Y1))
     return Y1
 
 
 def _error_estimate(
-    L: sp.spmatrix, mass: np.ndarray, theta: np.ndarray, X: np.ndarray, k: int, lam1: float
+    L: sp.spmatrix,
+    mass: np.ndarray,
+    theta: np.ndarray,
+    X: np.ndarray,
+    k: int,
+    lam1: float,
+    blocks: _Blocks,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Per pair (Kato–Temple relative eigenvalue error estimate, relative residual), (k,) each."""
-    R = L @ X[:, :k] - (mass[:, None] * X[:, :k]) * theta[:k]
-    r = np.sqrt(np.einsum("ij,ij->j", R, R / mass[:, None]))
+    R = _spmm(L, X[:, :k], blocks.view(_T0, k), blocks.threads)
+    T = blocks.view(_T1, k)
+    np.multiply(mass[:, None], X[:, :k], out=T)
+    T *= theta[:k]
+    R -= T
+    np.divide(R, mass[:, None], out=T)
+    r = np.sqrt(np.einsum("ij,ij->j", R, T))
     scale = np.maximum(theta[:k], lam1)
     gap = np.maximum(theta[-1] - theta[:k], 1e-300)
     return r * r / (gap * scale), r / scale
 
 
+def _next_degree(degree: int, before: float, after: float, tol: float) -> int:
+    """Chebyshev degree of the next step: what the last step's rate predicts is enough.
+
+    The last step of ``degree`` solves took the error estimate from ``before`` to
+    ``after``; at that rate per solve, the next step aims at half the tolerance.  It is
+    never more than ``_DEGREE`` (a step that falls short is followed by another one)
+    and the first step of a level (no rate known yet) always uses ``_DEGREE``.
+    """
+    if not (np.isfinite(before) and after > 0.0 and before > after):
+        return _DEGREE
+    rate = (before / after) ** (1.0 / degree)
+    need = np.log(after / (0.5 * tol)) / np.log(rate)
+    return int(min(_DEGREE, max(1, np.ceil(need))))
+
+
+@_without_huge_pages
 def fast_eigensolve(
     L: sp.spmatrix,
     mass: np.ndarray,
@@ -193,6 +423,7 @@ def fast_eigensolve(
     tol: float | None = None,
     max_steps: int | None = None,
     coarse_min: int | None = None,
+    threads: int | None = None,
 ) -> FastSpectrum:
     """The ``k`` smallest pairs of ``L φ = λ diag(mass) φ``; see the module docstring.
 
@@ -213,6 +444,9 @@ def fast_eigensolve(
         Rayleigh–Ritz steps allowed on the finest level (default 4).
     coarse_min : int, optional
         Levels up to this many unknowns are solved densely (default 600).
+    threads : int, optional
+        Threads of the block solves (the Rust core's pool; None: all cores). The
+        result does not depend on it.
 
     Returns
     -------
@@ -224,6 +458,7 @@ def fast_eigensolve(
         When the residual test fails after ``max_steps`` steps, or a
         factorisation fails.
     """
+    t_start = time.perf_counter()
     tol = _TOL if tol is None else tol
     max_steps = _MAX_STEPS if max_steps is None else max_steps
     coarse_min = _COARSE_MIN if coarse_min is None else coarse_min
@@ -258,30 +493,41 @@ def fast_eigensolve(
     steps = 0
     est = np.inf
     for lev in range(len(prolong) - 1, -1, -1):
-        X = prolong[lev] @ X
         Ll, Ml = levels[lev]
         nl = Ll.shape[0]
         finest = lev == 0
         want = min(nl - 1, p + (_N_RANDOM if finest else 0))
-        if X.shape[1] < want:  # a coarse level with fewer unknowns than p; the safeguard
-            X = np.hstack([X, rng.standard_normal((nl, want - X.shape[1]))])
+        m = X.shape[1]
+        blocks = _Blocks(nl, max(m, want), threads)
+        _spmm(prolong[lev], X, blocks.view(_X, m), threads)
+        if m < want:  # a coarse level with fewer unknowns than p; the safeguard
+            blocks[_X][:, m:want] = rng.standard_normal((nl, want - m))
+        X = blocks.view(_X, max(m, want))
         lumped = np.asarray(Ml.sum(axis=1)).ravel()
+        if _DEBUG:
+            print(f"level {lev} start t {time.perf_counter() - t_start:.2f}s", flush=True)
         try:
-            fac = _cholesky(Ll - sigma * Ml)
+            fac = _cholesky(Ll - sigma * Ml, threads)
         except (RuntimeError, ValueError) as exc:
             raise NotConverged(f"factorisation of level {lev}: {exc}") from None
+        if _DEBUG:
+            print(f"level {lev} factored t {time.perf_counter() - t_start:.2f}s", flush=True)
         locked = 0
+        degree, last_est = _DEGREE, np.inf
         for step in range(max_steps if finest else _MAX_STEPS_COARSE):
             # damp everything above the Ritz value half way between k and p (Weyl's law,
             # λ_j ∝ j on a surface, where fewer Ritz values are known)
             j = (k + p) // 2
             cut = float(theta[j]) if theta.shape[0] > j else float(theta[-1]) * j / theta.shape[0]
             # pairs that passed the test with a margin are kept as they are (locked)
-            Y = X.copy()
-            Y[:, locked:] = _filter(fac, Ml, X[:, locked:], cut, sigma, _DEGREE)
-            theta, X = _rayleigh_ritz(Ll, Ml, Y)
+            Y = blocks.view(_Y, X.shape[1])
+            Y[:, :locked] = X[:, :locked]
+            Y[:, locked:] = _filter(fac, Ml, X[:, locked:], cut, sigma, degree, blocks)
+            theta, X = _rayleigh_ritz(Ll, Ml, Y, blocks)
             if X.shape[1] < want:  # dependent columns were dropped: fresh random ones
-                X = np.hstack([X, rng.standard_normal((nl, want - X.shape[1]))])
+                m = X.shape[1]
+                X = blocks.view(_X, want)
+                X[:, m:] = rng.standard_normal((nl, want - m))
             if finest:
                 steps += 1
             if theta.shape[0] < k:
@@ -289,19 +535,21 @@ def fast_eigensolve(
             # the first non-zero Ritz value scales the test of the zero eigenvalues
             first = min(int(np.searchsorted(theta, 1e-8 * theta[k - 1], "right")), len(theta) - 1)
             lam1 = max(float(theta[first]), 1e-300)
-            ests, rels = _error_estimate(Ll, lumped, theta[:p], X[:, :p], k, lam1)
+            ests, rels = _error_estimate(Ll, lumped, theta[:p], X[:, :p], k, lam1, blocks)
             est, rel = float(ests.max()), float(rels.max())
             X, theta = X[:, :p], theta[:p]
             bad = (ests > _LOCK * tol) | (rels > _LOCK * _TOL_RESIDUAL)
             locked = int(np.argmax(bad)) if bad.any() else k
             if _DEBUG:
                 print(
-                    f"level {lev} n={nl} step {step} est {est:.2e} rel {rel:.2e} locked {locked}",
+                    f"level {lev} n={nl} step {step} degree {degree} est {est:.2e} rel {rel:.2e} "
+                    f"locked {locked} t {time.perf_counter() - t_start:.2f}s",
                     flush=True,
                 )
             loose = 1.0 if finest else _COARSE_LOOSE  # coarse levels only prepare a start
             if est <= loose * tol and rel <= loose * _TOL_RESIDUAL:
                 break
+            degree, last_est = _next_degree(degree, last_est, est, loose * tol), est
         else:
             if finest:
                 break

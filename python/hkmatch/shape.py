@@ -641,7 +641,9 @@ class Shape:
             # make the spectrum depend on the thread count
             _threads.check(threads)
             with threadpool_limits(limits=1, user_api="blas"):
-                spec = self._compute_spectrum(k, solver)
+                spec = self._compute_spectrum(
+                    k, solver, threads=_threads.check(threads) or _threads.current()
+                )
             if path is not None:
                 _write_cache(path, spec)
         else:
@@ -660,13 +662,15 @@ class Shape:
             return "fast" if int(self._active.sum()) >= _FAST_MIN else "exact"
         return choice
 
-    def _compute_spectrum(self, k: int, solver: str = "exact") -> Spectrum:
+    def _compute_spectrum(
+        self, k: int, solver: str = "exact", *, threads: int | None = None
+    ) -> Spectrum:
         L, M = self.laplacian()
         act = np.flatnonzero(self._active)
         if len(act) < self.n_vertices:
             L = L[act][:, act]
             M = sp.diags(M.diagonal()[act])
-        evals, evecs = _eigensolve(L, M, k, self._label, fast=solver == "fast")
+        evals, evecs = _eigensolve(L, M, k, self._label, fast=solver == "fast", threads=threads)
         order = np.argsort(evals)
         evals = np.clip(evals[order], 0.0, None)
         evecs = evecs[:, order]
@@ -750,7 +754,13 @@ def _size(n_bytes: float) -> str:
 
 
 def _eigensolve(
-    L: sp.spmatrix, M: sp.spmatrix, k: int, label: str, *, fast: bool = False
+    L: sp.spmatrix,
+    M: sp.spmatrix,
+    k: int,
+    label: str,
+    *,
+    fast: bool = False,
+    threads: int | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The ``k`` smallest pairs of ``L φ = λ M φ`` (dense below ``_DENSE_LIMIT``).
 
@@ -787,7 +797,7 @@ def _eigensolve(
         from ._eigen import NotConverged, fast_eigensolve
 
         try:
-            res = fast_eigensolve(L, M.diagonal(), k)
+            res = fast_eigensolve(L, M.diagonal(), k, threads=threads)
             return res.evals, res.evecs
         except (NotConverged, ImportError) as exc:
             why = "did not reach its tolerance" if isinstance(exc, NotConverged) else "is missing"

@@ -5,6 +5,7 @@
 //! panicking; `threads: None` runs in rayon's global pool, `Some(n)` in a
 //! dedicated pool of `n` threads. Results do not depend on the thread count.
 
+pub mod cholesky;
 pub mod error;
 pub mod geodesic;
 pub mod hkm;
@@ -12,6 +13,7 @@ pub mod l2;
 pub mod linf;
 pub mod pool;
 
+pub use cholesky::{csr_matmul, SparseCholesky};
 pub use error::{CoreError, Result};
 pub use geodesic::{pair_geodesic, EdgeGraph};
 pub use hkm::{heat_kernel_map, landmark_energies, propagate, Spectrum};

@@ -499,6 +499,218 @@ fn pair_geodesic<'py>(
     Ok(PyArray1::from_vec(py, d))
 }
 
+/// Borrow `obj` as a writeable C-contiguous float64 array of shape `(r, n)`, else `ValueError`.
+fn block_mut<'py>(
+    obj: &Bound<'py, PyAny>,
+    name: &str,
+    n: usize,
+) -> PyResult<numpy::PyReadwriteArray2<'py, f64>> {
+    let bad = || {
+        PyValueError::new_err(format!(
+            "`{name}` must be a writeable C-contiguous float64 numpy array of shape (r, {n}), got {}",
+            describe(obj)
+        ))
+    };
+    let a = obj.cast::<PyArray2<f64>>().map_err(|_| bad())?;
+    if !a.is_c_contiguous() || a.shape()[1] != n {
+        return Err(bad());
+    }
+    a.try_readwrite()
+        .map_err(|e| PyValueError::new_err(format!("`{name}` cannot be written: {e}")))
+}
+
+/// Borrow `obj` as a C-contiguous float64 array of shape `(r, n)`, else `ValueError`.
+fn block<'py>(
+    obj: &Bound<'py, PyAny>,
+    name: &str,
+    n: usize,
+    r: usize,
+) -> PyResult<PyReadonlyArrayDyn<'py, f64>> {
+    let a = array::<f64>(obj, name, 2, &format!("({r}, {n})"))?;
+    if a.shape() != [r, n] {
+        return Err(PyValueError::new_err(format!(
+            "`{name}` must have shape ({r}, {n}), got {}",
+            shape_str(a.shape())
+        )));
+    }
+    Ok(a)
+}
+
+/// Sparse Cholesky factor of a symmetric positive definite matrix (supernodal, AMD
+/// ordering), for block solves.
+///
+/// Parameters
+/// ----------
+/// indptr : (n + 1,) int64
+/// indices : (nnz,) int64
+/// data : (nnz,) float64
+///     The matrix in compressed sparse column form (scipy's ``csc_matrix`` after
+///     ``sum_duplicates()`` and ``sort_indices()``). Only the lower triangle is read.
+///
+/// Raises
+/// ------
+/// ValueError
+///     Malformed arrays, non-finite values, or a matrix that is not positive definite.
+#[pyclass(module = "hkmatch._core", name = "Cholesky", frozen)]
+struct Cholesky {
+    inner: core::SparseCholesky,
+}
+
+#[pymethods]
+impl Cholesky {
+    #[new]
+    fn new(
+        py: Python<'_>,
+        indptr: &Bound<'_, PyAny>,
+        indices: &Bound<'_, PyAny>,
+        data: &Bound<'_, PyAny>,
+    ) -> PyResult<Self> {
+        let p = array::<i64>(indptr, "indptr", 1, "(n + 1,)")?;
+        let i = array::<i64>(indices, "indices", 1, "(nnz,)")?;
+        let d = array::<f64>(data, "data", 1, "(nnz,)")?;
+        let (ps, is, ds) = (slice(&p), slice(&i), slice(&d));
+        if ps.is_empty() {
+            return Err(PyValueError::new_err(
+                "`indptr` must have n + 1 >= 1 entries, got 0",
+            ));
+        }
+        let n = ps.len() - 1;
+        let inner = py
+            .detach(|| core::SparseCholesky::factor(n, ps, is, ds))
+            .py()?;
+        Ok(Cholesky { inner })
+    }
+
+    /// Order ``n`` of the matrix.
+    #[getter]
+    fn n(&self) -> usize {
+        self.inner.n()
+    }
+
+    /// Stored values of the factor (its memory in float64 words).
+    #[getter]
+    fn factor_len(&self) -> usize {
+        self.inner.factor_len()
+    }
+
+    /// Overwrite ``b`` with ``A⁻¹`` applied to each of its rows.
+    ///
+    /// Parameters
+    /// ----------
+    /// b : (r, n) float64, C-contiguous, writeable
+    ///     One right-hand side per row (the transpose of a Fortran-ordered (n, r) block).
+    /// threads : int, optional
+    ///     Rows are solved in fixed chunks in parallel; the result does not depend on it.
+    #[pyo3(signature = (b, threads=None))]
+    fn solve_in_place(
+        &self,
+        py: Python<'_>,
+        b: &Bound<'_, PyAny>,
+        threads: Option<i64>,
+    ) -> PyResult<()> {
+        let threads = core::check_threads(threads).py()?;
+        let n = self.inner.n();
+        let mut w = block_mut(b, "b", n)?;
+        let r = w.shape()[0];
+        let buf = w
+            .as_slice_mut()
+            .map_err(|_| PyValueError::new_err("`b` is not contiguous"))?;
+        let inner = &self.inner;
+        py.detach(|| inner.solve_in_place(buf, r, threads)).py()
+    }
+
+    /// One fused step of a polynomial filter: ``out = a · A⁻¹ (mass · y1) + b · y1 + c · y0``.
+    ///
+    /// Parameters
+    /// ----------
+    /// mass : (n,) float64
+    ///     The diagonal of the mass matrix.
+    /// y1, y0 : (r, n) float64, C-contiguous
+    ///     One vector per row (transposes of Fortran-ordered blocks); ``y0`` may be None.
+    /// out : (r, n) float64, C-contiguous, writeable
+    /// a, b, c : float
+    /// threads : int, optional
+    #[pyo3(signature = (mass, y1, y0, out, a, b, c, threads=None))]
+    #[allow(clippy::too_many_arguments)]
+    fn filter_step(
+        &self,
+        py: Python<'_>,
+        mass: &Bound<'_, PyAny>,
+        y1: &Bound<'_, PyAny>,
+        y0: Option<&Bound<'_, PyAny>>,
+        out: &Bound<'_, PyAny>,
+        a: f64,
+        b: f64,
+        c: f64,
+        threads: Option<i64>,
+    ) -> PyResult<()> {
+        let threads = core::check_threads(threads).py()?;
+        let n = self.inner.n();
+        let m = array::<f64>(mass, "mass", 1, "(n,)")?;
+        let mut w = block_mut(out, "out", n)?;
+        let r = w.shape()[0];
+        let u = block(y1, "y1", n, r)?;
+        let v = match y0 {
+            Some(o) if !o.is_none() => Some(block(o, "y0", n, r)?),
+            _ => None,
+        };
+        let (ms, us) = (slice(&m), slice(&u));
+        let vs = v.as_ref().map(|v| slice(v));
+        let buf = w
+            .as_slice_mut()
+            .map_err(|_| PyValueError::new_err("`out` is not contiguous"))?;
+        let inner = &self.inner;
+        py.detach(|| inner.filter_step(ms, us, vs, buf, r, [a, b, c], threads))
+            .py()
+    }
+}
+
+/// ``out = A y`` for a CSR matrix and blocks stored by rows (transposes of Fortran blocks).
+///
+/// Parameters
+/// ----------
+/// indptr : (nrows + 1,) int64
+/// indices, data : (nnz,) int64, float64
+/// ncols : int
+///     Columns of ``A``.
+/// y : (r, ncols) float64, C-contiguous
+/// out : (r, nrows) float64, C-contiguous, writeable
+/// threads : int, optional
+#[pyfunction]
+#[pyo3(signature = (indptr, indices, data, ncols, y, out, threads=None))]
+#[allow(clippy::too_many_arguments)]
+fn csr_matmul(
+    py: Python<'_>,
+    indptr: &Bound<'_, PyAny>,
+    indices: &Bound<'_, PyAny>,
+    data: &Bound<'_, PyAny>,
+    ncols: usize,
+    y: &Bound<'_, PyAny>,
+    out: &Bound<'_, PyAny>,
+    threads: Option<i64>,
+) -> PyResult<()> {
+    let threads = core::check_threads(threads).py()?;
+    let p = array::<i64>(indptr, "indptr", 1, "(nrows + 1,)")?;
+    let i = array::<i64>(indices, "indices", 1, "(nnz,)")?;
+    let d = array::<f64>(data, "data", 1, "(nnz,)")?;
+    let (ps, is, ds) = (slice(&p), slice(&i), slice(&d));
+    if ps.is_empty() {
+        return Err(PyValueError::new_err(
+            "`indptr` must have nrows + 1 >= 1 entries, got 0",
+        ));
+    }
+    let nrows = ps.len() - 1;
+    let mut w = block_mut(out, "out", nrows)?;
+    let r = w.shape()[0];
+    let yv = block(y, "y", ncols, r)?;
+    let ys = slice(&yv);
+    let buf = w
+        .as_slice_mut()
+        .map_err(|_| PyValueError::new_err("`out` is not contiguous"))?;
+    py.detach(|| core::csr_matmul(nrows, ncols, ps, is, ds, ys, buf, r, threads))
+        .py()
+}
+
 /// Rust core of hkmatch (exact L∞ and L2 search, heat-kernel maps, landmark search, geodesics).
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
@@ -510,5 +722,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(landmark_energies, m)?)?;
     m.add_function(wrap_pyfunction!(propagate, m)?)?;
     m.add_function(wrap_pyfunction!(pair_geodesic, m)?)?;
+    m.add_function(wrap_pyfunction!(csr_matmul, m)?)?;
+    m.add_class::<Cholesky>()?;
     Ok(())
 }
