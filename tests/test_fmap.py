@@ -231,3 +231,20 @@ def test_match_reports_the_descriptor_candidate(figure_source, figure_permuted, 
     np.testing.assert_array_equal(m.landmarks[:, 1], m.map[best[:, 0]])
     assert np.isfinite(m.energy) and np.all(np.isfinite(m.distance[m.map >= 0]))
     assert m.orientation > 0.9
+
+
+def test_landmark_descriptors_are_the_scaled_heat_kernel_columns(small_sphere):
+    s = small_sphere
+    spec = s.spectrum(20)
+    ids = np.array([0, 7, 11])
+    times = np.array([0.01, 0.05, 0.2])
+    D = fmap.landmark_descriptors(s, spec, ids, times)
+    hk = hkmatch.heat_kernel(s, ids, np.arange(s.n_vertices), times, spec)  # (T, L, n)
+    assert D.shape == (s.n_vertices, len(ids) * len(times))
+    for j, t in enumerate(times):
+        for i in range(len(ids)):
+            np.testing.assert_allclose(D[:, j * len(ids) + i], t * hk[j, i], rtol=1e-12, atol=1e-15)
+    # and the heat kernel itself against its definition
+    phi, lam = spec.evecs, spec.evals
+    want = np.einsum("k,ak,bk->ab", np.exp(-0.05 * lam), phi[ids], phi)
+    np.testing.assert_allclose(hk[1], want, rtol=1e-12, atol=1e-15)

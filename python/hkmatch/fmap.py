@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from .heat import heat_kernel
 from .shape import Shape, Spectrum, outward_normals
 
 __all__ = [
@@ -55,10 +54,8 @@ W_ORIENTATION = 0.01
 WKS_ENERGIES = 100
 WKS_EVERY = 5
 WKS_SIGMA = 7.0
-#: faces per block in the operator assembly (bounds the memory at large n)
-_FACE_BLOCK = 1 << 16
-#: largest basis cache (float64 values) kept on a shape: faces × k × (3 + 1)
-_CACHE_LIMIT = 1 << 24
+#: values (faces × descriptors × k) per block of the operator assembly (32 MiB)
+_BLOCK_VALUES = 1 << 22
 
 
 def _face_frame(shape: Shape) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -82,22 +79,18 @@ def _face_frame(shape: Shape) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return shape._derived["fmap_faces"]  # type: ignore[no-any-return]
 
 
-def _gradients(
-    V: np.ndarray, F: np.ndarray, n: np.ndarray, area: np.ndarray, X: np.ndarray
-) -> np.ndarray:
-    """Per-face gradients of the vertex functions ``X (nv, d)``: ``(m, d, 3)``."""
-    out = np.zeros((len(F), X.shape[1], 3))
-    for c in range(3):
-        e = V[F[:, (c + 2) % 3]] - V[F[:, (c + 1) % 3]]  # edge opposite corner c
-        g = np.cross(n, e) / (2.0 * area[:, None])  # gradient of the hat function
-        out += X[F[:, c], :, None] * g[:, None, :]
-    return out
-
-
 def orientation_operators(
     shape: Shape, spectrum: Spectrum, descriptors: np.ndarray, k: int
 ) -> np.ndarray:
     """Reduced operators ``Φᵀ M (g ↦ ⟨n × ∇f, ∇g⟩) Φ`` of each descriptor ``f``.
+
+    With piecewise-linear ``f`` and ``g`` and the lumped face mass (a third of the face
+    area at each corner), the face area cancels: on a face with corners ``v_0, v_1,
+    v_2`` in the order of its outward normal, ``⟨n × ∇f, ∇g⟩ = Σ_c (f(v_{c−1}) −
+    f(v_{c+1})) g(v_c) / (2A)``, so the operator is
+    ``(1/6) Σ_faces u_f ⊗ Σ_c (f(v_{c−1}) − f(v_{c+1})) φ(v_c)`` with ``u_f = Σ_c φ(v_c)``:
+    a small matrix product per face and one GEMM per block of faces, no gradients.
+    (The per-face gradient computation is the test oracle.)
 
     Parameters
     ----------
@@ -113,45 +106,38 @@ def orientation_operators(
     -------
     (d, k, k) float64
     """
-    F, n, area = _face_frame(shape)
-    V = shape.V_normalized
+    F, _, _ = _face_frame(shape)
     Phi = spectrum.evecs[:, :k]
-    ops = np.zeros((descriptors.shape[1], k, k))
-    # the basis part is the same for every descriptor set: kept on the shape when small
-    key = f"fmap_basis_{k}"
-    held = shape._derived.get(key)
-    cache = held[1] if held is not None and held[0] is spectrum else None
-    if cache is None and len(F) * k * 4 <= _CACHE_LIMIT:
-        cache = []
-        for a in range(0, len(F), _FACE_BLOCK):
-            Fb = F[a : a + _FACE_BLOCK]
-            ab = area[a : a + _FACE_BLOCK]
-            Gp = _gradients(V, Fb, n[a : a + _FACE_BLOCK], ab, Phi)
-            S = (Phi[Fb[:, 0]] + Phi[Fb[:, 1]] + Phi[Fb[:, 2]]) * (ab[:, None] / 3.0)
-            cache.append((Gp, S))
-        shape._derived[key] = (spectrum, cache)  # the spectrum it belongs to
-    for i, a in enumerate(range(0, len(F), _FACE_BLOCK)):
-        sl = slice(a, a + _FACE_BLOCK)
-        Fb, nb, ab = F[sl], n[sl], area[sl]
-        Jf = np.cross(nb[:, None, :], _gradients(V, Fb, nb, ab, descriptors))
-        if cache is not None:
-            Gp, S = cache[i]
-        else:
-            Gp = _gradients(V, Fb, nb, ab, Phi)
-            S = (Phi[Fb[:, 0]] + Phi[Fb[:, 1]] + Phi[Fb[:, 2]]) * (ab[:, None] / 3.0)
-        inner = np.matmul(Jf, Gp.transpose(0, 2, 1))  # (f, d, k): <n x grad f_d, grad phi_b>
-        d = inner.shape[1]
-        # Σ_f S[f, a] inner[f, d, b] as one GEMM
-        ops += (S.T @ inner.reshape(len(Fb), d * k)).reshape(k, d, k).transpose(1, 0, 2)
+    D = np.asarray(descriptors, dtype=np.float64)
+    d = D.shape[1]
+    ops = np.zeros((d, k, k))
+    block = max(1024, _BLOCK_VALUES // max(1, d * k))
+    for a in range(0, len(F), block):
+        Fb = F[a : a + block]
+        P = np.stack([Phi[Fb[:, c]] for c in range(3)], axis=1)  # (f, 3, k)
+        Dv = np.stack([D[Fb[:, c]] for c in range(3)], axis=1)  # (f, 3, d)
+        coef = Dv[:, [2, 0, 1], :] - Dv[:, [1, 2, 0], :]  # f(v_{c-1}) - f(v_{c+1})
+        Y = np.matmul(coef.transpose(0, 2, 1), P)  # (f, d, k)
+        U = P.sum(axis=1)  # (f, k)
+        # Σ_f U[f, a] Y[f, d, b] as one GEMM
+        ops += (U.T @ Y.reshape(len(Fb), d * k)).reshape(k, d, k).transpose(1, 0, 2)
+    ops /= 6.0
     return ops
 
 
 def landmark_descriptors(
     shape: Shape, spectrum: Spectrum, ids: np.ndarray, times: np.ndarray
 ) -> np.ndarray:
-    """Heat kernel map columns ``t k_t(p, x)`` of every landmark and time, ``(n, L·T')``."""
-    hk = heat_kernel(shape, ids, np.arange(shape.n_vertices), times, spectrum)  # (T', L, n)
-    return (hk * times[:, None, None]).reshape(-1, shape.n_vertices).T
+    """Heat kernel map columns ``t k_t(p, x)`` of every landmark and time, ``(n, L·T')``.
+
+    Column ``j·L + l`` is time ``j`` of landmark ``l``: one GEMM ``Φ (n, k) @ (k, L·T')``.
+    """
+    ids = np.asarray(ids, dtype=np.int64).ravel()
+    times = np.asarray(times, dtype=np.float64).ravel()
+    w = np.exp(-np.outer(times, spectrum.evals)) * times[:, None]  # (T', k)
+    px = spectrum.evecs[ids]  # (L, k)
+    coef = (w[:, None, :] * px[None, :, :]).reshape(-1, px.shape[1])  # (T'·L, k)
+    return spectrum.evecs @ coef.T
 
 
 def descriptor_times(times: np.ndarray) -> np.ndarray:

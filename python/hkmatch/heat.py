@@ -105,7 +105,9 @@ def heat_kernel(shape: Any, x: Any, y: Any, times: Any, k: int | Spectrum = 100)
     t = _check_times(times)
     w = np.exp(-np.outer(t, spec.evals))  # (T, k)
     px, py = spec.evecs[xi], spec.evecs[yi]
-    return np.einsum("ak,tk,bk->tab", px, w, py)
+    # one GEMM: (T·a, k) @ (k, b)
+    left = (w[:, None, :] * px[None, :, :]).reshape(-1, px.shape[1])
+    return (left @ py.T).reshape(len(t), len(xi), len(yi))
 
 
 def heat_kernel_map(
