@@ -43,9 +43,25 @@ def test_smoothing_is_the_implicit_heat_step():
     want = spla.splu((M + t * L).tocsc()).solve(m * H0)
     got = mean_curvature(S, t)
     np.testing.assert_allclose(mean_curvature(S, 0.0), H0, rtol=1e-12, atol=1e-12)
-    assert np.max(np.abs(got - want)) < 1e-4 * np.max(np.abs(want))
+    assert np.max(np.abs(got - want)) < 1e-10 * np.max(np.abs(want))
     # smoothing shrinks the spread of the bumps
     assert np.std(got) < 0.8 * np.std(H0)
+
+
+def test_curvature_smoothing_falls_back_to_conjugate_gradients(monkeypatch):
+    from hkmatch import _core
+
+    V, F = bumpy_sphere([[1, 0, 0], [0, 1, 0], [0, 0, -1]], [0.4, -0.2, 0.3])
+    direct = mean_curvature(Shape(V, F), 2e-3)
+
+    class Broken:
+        def __init__(self, *args):
+            raise ValueError("`matrix` is not positive definite")
+
+    monkeypatch.setattr(_core, "Cholesky", Broken)
+    fallback = mean_curvature(Shape(V, F), 2e-3)
+    assert np.max(np.abs(fallback - direct)) < 1e-4 * np.max(np.abs(direct))
+    assert not np.array_equal(fallback, direct)  # the other path did run
 
 
 def test_curvature_scale_does_not_depend_on_the_resolution():
