@@ -24,6 +24,18 @@ use crate::pool::run_in_pool;
 /// per cent of a whole block's; fixed, so threads never change the arithmetic).
 pub const SOLVE_CHUNK: usize = 40;
 
+/// Error unless `len` values hold `ncols` columns of `n` rows.
+fn check_block(name: &'static str, len: usize, n: usize, ncols: usize) -> Result<()> {
+    if len == n * ncols {
+        Ok(())
+    } else {
+        Err(invalid(
+            name,
+            format!("must hold {ncols} columns of {n}, got {len} values"),
+        ))
+    }
+}
+
 /// A sparse Cholesky factor `A = LLᵀ` (fill-reducing permutation included).
 pub struct SparseCholesky {
     symbolic: SymbolicCholesky<usize>,
@@ -163,6 +175,26 @@ impl SparseCholesky {
         self.values.len()
     }
 
+    /// Solve one chunk of at most `SOLVE_CHUNK` columns in place, sequentially, with a
+    /// workspace from the pool (allocated on first use).
+    fn solve_chunk(&self, chunk: &mut [f64]) {
+        let n = self.n;
+        let cols = chunk.len() / n;
+        let llt = LltRef::<usize, f64>::new(&self.symbolic, &self.values);
+        let taken = self.workspaces.lock().map(|mut w| w.pop()).unwrap_or(None);
+        let mut buf = taken.unwrap_or_else(|| {
+            MemBuffer::new(
+                self.symbolic
+                    .solve_in_place_scratch::<f64>(SOLVE_CHUNK, Par::Seq),
+            )
+        });
+        let rhs = MatMut::from_column_major_slice_mut(chunk, n, cols);
+        llt.solve_in_place_with_conj(Conj::No, rhs, Par::Seq, MemStack::new(&mut buf));
+        if let Ok(mut w) = self.workspaces.lock() {
+            w.push(buf);
+        }
+    }
+
     /// Overwrite `b` (n × ncols, column-major: column `j` is `b[j*n..(j+1)*n]`) with
     /// `A⁻¹ b`. `threads: None` runs in rayon's global pool, `Some(t)` in a pool of `t`.
     pub fn solve_in_place(
@@ -172,30 +204,13 @@ impl SparseCholesky {
         threads: Option<usize>,
     ) -> Result<()> {
         let n = self.n;
-        if b.len() != n * ncols {
-            return Err(invalid(
-                "b",
-                format!("must hold {ncols} columns of {n}, got {} values", b.len()),
-            ));
-        }
+        check_block("b", b.len(), n, ncols)?;
         if n == 0 || ncols == 0 {
             return Ok(());
         }
-        let llt = LltRef::<usize, f64>::new(&self.symbolic, &self.values);
-        let scratch = self
-            .symbolic
-            .solve_in_place_scratch::<f64>(SOLVE_CHUNK, Par::Seq);
         run_in_pool(threads, || {
-            b.par_chunks_mut(n * SOLVE_CHUNK).for_each(|chunk| {
-                let cols = chunk.len() / n;
-                let taken = self.workspaces.lock().map(|mut w| w.pop()).unwrap_or(None);
-                let mut buf = taken.unwrap_or_else(|| MemBuffer::new(scratch));
-                let rhs = MatMut::from_column_major_slice_mut(chunk, n, cols);
-                llt.solve_in_place_with_conj(Conj::No, rhs, Par::Seq, MemStack::new(&mut buf));
-                if let Ok(mut w) = self.workspaces.lock() {
-                    w.push(buf);
-                }
-            });
+            b.par_chunks_mut(n * SOLVE_CHUNK)
+                .for_each(|chunk| self.solve_chunk(chunk));
             Ok(())
         })
     }
@@ -231,27 +246,17 @@ impl SparseCholesky {
             .into_iter()
             .chain(y0.map(|y| ("y0", y.len())))
         {
-            if len != n * ncols {
-                return Err(invalid(
-                    name,
-                    format!("must hold {ncols} columns of {n}, got {len} values"),
-                ));
-            }
+            check_block(name, len, n, ncols)?;
         }
         if n == 0 || ncols == 0 {
             return Ok(());
         }
         let [a, b, c] = coef;
-        let llt = LltRef::<usize, f64>::new(&self.symbolic, &self.values);
-        let scratch = self
-            .symbolic
-            .solve_in_place_scratch::<f64>(SOLVE_CHUNK, Par::Seq);
         let width = n * SOLVE_CHUNK;
         run_in_pool(threads, || {
             out.par_chunks_mut(width)
                 .enumerate()
                 .for_each(|(k, chunk)| {
-                    let cols = chunk.len() / n;
                     let lo = k * width;
                     let y1c = &y1[lo..lo + chunk.len()];
                     for (col, ycol) in chunk.chunks_mut(n).zip(y1c.chunks(n)) {
@@ -259,13 +264,7 @@ impl SparseCholesky {
                             *o = m * y;
                         }
                     }
-                    let taken = self.workspaces.lock().map(|mut w| w.pop()).unwrap_or(None);
-                    let mut buf = taken.unwrap_or_else(|| MemBuffer::new(scratch));
-                    let rhs = MatMut::from_column_major_slice_mut(chunk, n, cols);
-                    llt.solve_in_place_with_conj(Conj::No, rhs, Par::Seq, MemStack::new(&mut buf));
-                    if let Ok(mut w) = self.workspaces.lock() {
-                        w.push(buf);
-                    }
+                    self.solve_chunk(chunk);
                     match y0 {
                         Some(y0) => {
                             let y0c = &y0[lo..lo + chunk.len()];
@@ -324,18 +323,8 @@ pub fn csr_matmul(
             format!("contains column {bad} of a matrix with {ncols_a} columns"),
         ));
     }
-    if y.len() != ncols_a * r {
-        return Err(invalid(
-            "y",
-            format!("must hold {r} columns of {ncols_a}, got {} values", y.len()),
-        ));
-    }
-    if out.len() != nrows * r {
-        return Err(invalid(
-            "out",
-            format!("must hold {r} columns of {nrows}, got {} values", out.len()),
-        ));
-    }
+    check_block("y", y.len(), ncols_a, r)?;
+    check_block("out", out.len(), nrows, r)?;
     if nrows == 0 || r == 0 {
         return Ok(());
     }
