@@ -206,6 +206,13 @@ def _prolongator(L: sp.csr_matrix, mass: np.ndarray) -> sp.csr_matrix:
     return P
 
 
+def _diagonal(A: sp.spmatrix) -> np.ndarray | None:
+    """The diagonal of ``A`` when it is stored as a diagonal matrix (the lumped mass), else None."""
+    if A.format == "dia" and A.offsets.tolist() == [0]:
+        return A.data[0][: A.shape[0]]
+    return None
+
+
 def _spmm(
     A: sp.spmatrix, Y: np.ndarray, out: np.ndarray | None = None, threads: int | None = None
 ) -> np.ndarray:
@@ -218,8 +225,9 @@ def _spmm(
     """
     if out is None:
         out = np.empty((A.shape[0], Y.shape[1]), order="F")
-    if A.format == "dia" and A.offsets.tolist() == [0]:
-        np.multiply(A.data[0][: Y.shape[0], None], Y, out=out)
+    diagonal = _diagonal(A)
+    if diagonal is not None:
+        np.multiply(diagonal[:, None], Y, out=out)
         return out
     from . import _core
 
@@ -363,7 +371,7 @@ def _filter(
             out -= Y0
         return out
 
-    diagonal = M.data[0] if M.format == "dia" and M.offsets.tolist() == [0] else None
+    diagonal = _diagonal(M)
     # e = c: T_1(x) = x / c - 1, T_{j+1} = 2 (x / c - 1) T_j - T_{j-1}
     Y0, Y1 = X, step(X, None, 1.0 / c, -1.0)
     for _ in range(degree - 1):

@@ -207,23 +207,17 @@ def _spd_solve(A: sp.spmatrix, b: np.ndarray, x0: np.ndarray) -> np.ndarray:
 
     The Rust core's sparse Cholesky (``_core.Cholesky``); conjugate gradients (Jacobi
     preconditioned, relative residual 1e-6, from ``x0``) when the factorisation fails.
-    At 500k vertices the factor and solve take about a second where conjugate
-    gradients took 600 iterations and 9 s.
+    At 500k vertices the factor and solve took 1.6 s where conjugate gradients took
+    600 iterations and 9 s.
     """
-    from . import _core
+    from ._eigen import _cholesky
 
-    C = sp.csc_matrix(A, dtype=np.float64)
-    C.sum_duplicates()
-    C.sort_indices()
     try:
-        fac = _core.Cholesky(C.indptr.astype(np.int64), C.indices.astype(np.int64), C.data)
+        fac = _cholesky(A)
     except ValueError:
-        d = C.diagonal()
-        x, _ = spla.cg(C, b, x0=x0, rtol=1e-6, maxiter=2000, M=sp.diags(1.0 / d))
+        x, _ = spla.cg(A, b, x0=x0, rtol=1e-6, maxiter=2000, M=sp.diags(1.0 / A.diagonal()))
         return np.asarray(x)
-    out = np.array(b, dtype=np.float64, order="C")[None, :]
-    fac.solve_in_place(out)
-    return out[0]
+    return fac.solve(np.array(b, dtype=np.float64)[:, None])[:, 0]  # a copy: solved in place
 
 
 def mean_curvature(shape: Shape, t: float = 0.0) -> np.ndarray:

@@ -639,11 +639,9 @@ class Shape:
             # sparse solves, multithreaded BLAS spins against other processes (5x
             # slower with a second busy process on 2 cores) and its reductions would
             # make the spectrum depend on the thread count
-            _threads.check(threads)
+            budget = _threads.check(threads) or _threads.current()
             with threadpool_limits(limits=1, user_api="blas"):
-                spec = self._compute_spectrum(
-                    k, solver, threads=_threads.check(threads) or _threads.current()
-                )
+                spec = self._compute_spectrum(k, solver, threads=budget)
             if path is not None:
                 _write_cache(path, spec)
         else:

@@ -36,6 +36,87 @@ fn check_block(name: &'static str, len: usize, n: usize, ncols: usize) -> Result
     }
 }
 
+/// Error unless `indptr`, `indices` and `data` are a compressed sparse matrix with
+/// `n_outer` compressed lines (columns of CSC, rows of CSR) of `n_inner` entries each:
+/// `indptr` has n_outer + 1 non-decreasing entries from 0 to nnz, every index is in
+/// `0..n_inner` and, with `sorted`, strictly increasing within its line. `names` are
+/// the words for an outer and an inner line in the messages.
+fn check_compressed(
+    indptr: &[i64],
+    indices: &[i64],
+    data: &[f64],
+    n_outer: usize,
+    n_inner: usize,
+    names: (&str, &str),
+    sorted: bool,
+) -> Result<()> {
+    let (outer, inner) = names;
+    if indptr.len() != n_outer + 1 {
+        return Err(invalid(
+            "indptr",
+            format!(
+                "must have n + 1 = {} entries, got {}",
+                n_outer + 1,
+                indptr.len()
+            ),
+        ));
+    }
+    if indices.len() != data.len() {
+        return Err(invalid(
+            "indices",
+            format!(
+                "must have as many entries as `data` ({}), got {}",
+                data.len(),
+                indices.len()
+            ),
+        ));
+    }
+    if indptr[0] != 0 || indptr[n_outer] as u64 != indices.len() as u64 {
+        return Err(invalid(
+            "indptr",
+            format!(
+                "must start at 0 and end at nnz = {}, got {} .. {}",
+                indices.len(),
+                indptr[0],
+                indptr[n_outer]
+            ),
+        ));
+    }
+    for j in 0..n_outer {
+        let (a, b) = (indptr[j], indptr[j + 1]);
+        if b < a {
+            return Err(invalid(
+                "indptr",
+                format!(
+                    "must be non-decreasing, but entry {} is {} after {}",
+                    j + 1,
+                    b,
+                    a
+                ),
+            ));
+        }
+        let mut prev: i64 = -1;
+        for &i in &indices[a as usize..b as usize] {
+            if i < 0 || i as u64 >= n_inner as u64 {
+                return Err(invalid(
+                    "indices",
+                    format!(
+                        "contains {inner} {i} in {outer} {j} of a matrix with {n_inner} {inner}s"
+                    ),
+                ));
+            }
+            if sorted && i <= prev {
+                return Err(invalid(
+                    "indices",
+                    format!("must be strictly increasing within a {outer} ({outer} {j})"),
+                ));
+            }
+            prev = i;
+        }
+    }
+    Ok(())
+}
+
 /// A sparse Cholesky factor `A = LLᵀ` (fill-reducing permutation included).
 pub struct SparseCholesky {
     symbolic: SymbolicCholesky<usize>,
@@ -64,69 +145,10 @@ impl SparseCholesky {
     /// Errors name the argument at fault; a matrix that is not positive definite is an
     /// error naming the column where the factorisation broke down.
     pub fn factor(n: usize, indptr: &[i64], indices: &[i64], data: &[f64]) -> Result<Self> {
-        if indptr.len() != n + 1 {
-            return Err(invalid(
-                "indptr",
-                format!("must have n + 1 = {} entries, got {}", n + 1, indptr.len()),
-            ));
-        }
-        if indices.len() != data.len() {
-            return Err(invalid(
-                "indices",
-                format!(
-                    "must have as many entries as `data` ({}), got {}",
-                    data.len(),
-                    indices.len()
-                ),
-            ));
-        }
-        if indptr[0] != 0 || indptr[n] as u64 != indices.len() as u64 {
-            return Err(invalid(
-                "indptr",
-                format!(
-                    "must start at 0 and end at nnz = {}, got {} .. {}",
-                    indices.len(),
-                    indptr[0],
-                    indptr[n]
-                ),
-            ));
-        }
+        check_compressed(indptr, indices, data, n, n, ("column", "row"), true)?;
         check_finite("data", data)?;
-        let mut col_ptr = Vec::with_capacity(n + 1);
-        let mut row_idx = Vec::with_capacity(indices.len());
-        col_ptr.push(0usize);
-        for j in 0..n {
-            let (a, b) = (indptr[j], indptr[j + 1]);
-            if b < a {
-                return Err(invalid(
-                    "indptr",
-                    format!(
-                        "must be non-decreasing, but entry {} is {} after {}",
-                        j + 1,
-                        b,
-                        a
-                    ),
-                ));
-            }
-            let mut prev: i64 = -1;
-            for &i in &indices[a as usize..b as usize] {
-                if i < 0 || i as u64 >= n as u64 {
-                    return Err(invalid(
-                        "indices",
-                        format!("contains row {i} in column {j} of a {n} x {n} matrix"),
-                    ));
-                }
-                if i <= prev {
-                    return Err(invalid(
-                        "indices",
-                        format!("must be strictly increasing within a column (column {j})"),
-                    ));
-                }
-                prev = i;
-                row_idx.push(i as usize);
-            }
-            col_ptr.push(row_idx.len());
-        }
+        let col_ptr: Vec<usize> = indptr.iter().map(|&p| p as usize).collect();
+        let row_idx: Vec<usize> = indices.iter().map(|&i| i as usize).collect();
         let sym = SymbolicSparseColMatRef::new_checked(n, n, &col_ptr, None, &row_idx);
         let mat = SparseColMatRef::<usize, f64>::new(sym, data);
         let symbolic = factorize_symbolic_cholesky(
@@ -298,31 +320,15 @@ pub fn csr_matmul(
     r: usize,
     threads: Option<usize>,
 ) -> Result<()> {
-    if indptr.len() != nrows + 1 {
-        return Err(invalid(
-            "indptr",
-            format!(
-                "must have nrows + 1 = {} entries, got {}",
-                nrows + 1,
-                indptr.len()
-            ),
-        ));
-    }
-    if indices.len() != data.len() || indptr[nrows] as u64 != data.len() as u64 || indptr[0] != 0 {
-        return Err(invalid("indptr", "does not match `indices` and `data`"));
-    }
-    if indptr.windows(2).any(|w| w[1] < w[0]) {
-        return Err(invalid("indptr", "must be non-decreasing"));
-    }
-    if let Some(&bad) = indices
-        .iter()
-        .find(|&&j| j < 0 || j as u64 >= ncols_a as u64)
-    {
-        return Err(invalid(
-            "indices",
-            format!("contains column {bad} of a matrix with {ncols_a} columns"),
-        ));
-    }
+    check_compressed(
+        indptr,
+        indices,
+        data,
+        nrows,
+        ncols_a,
+        ("row", "column"),
+        false,
+    )?;
     check_block("y", y.len(), ncols_a, r)?;
     check_block("out", out.len(), nrows, r)?;
     if nrows == 0 || r == 0 {

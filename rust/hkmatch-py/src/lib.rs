@@ -499,6 +499,30 @@ fn pair_geodesic<'py>(
     Ok(PyArray1::from_vec(py, d))
 }
 
+/// The three arrays of a compressed sparse matrix (`indptr` (n + 1,) int64, `indices`
+/// (nnz,) int64, `data` (nnz,) float64), borrowed; `indptr` must not be empty.
+type Compressed<'py> = (
+    PyReadonlyArrayDyn<'py, i64>,
+    PyReadonlyArrayDyn<'py, i64>,
+    PyReadonlyArrayDyn<'py, f64>,
+);
+
+fn compressed<'py>(
+    indptr: &Bound<'py, PyAny>,
+    indices: &Bound<'py, PyAny>,
+    data: &Bound<'py, PyAny>,
+) -> PyResult<Compressed<'py>> {
+    let p = array::<i64>(indptr, "indptr", 1, "(n + 1,)")?;
+    let i = array::<i64>(indices, "indices", 1, "(nnz,)")?;
+    let d = array::<f64>(data, "data", 1, "(nnz,)")?;
+    if p.shape()[0] == 0 {
+        return Err(PyValueError::new_err(
+            "`indptr` must have n + 1 >= 1 entries, got 0",
+        ));
+    }
+    Ok((p, i, d))
+}
+
 /// Borrow `obj` as a writeable C-contiguous float64 array of shape `(r, n)`, else `ValueError`.
 fn block_mut<'py>(
     obj: &Bound<'py, PyAny>,
@@ -565,15 +589,8 @@ impl Cholesky {
         indices: &Bound<'_, PyAny>,
         data: &Bound<'_, PyAny>,
     ) -> PyResult<Self> {
-        let p = array::<i64>(indptr, "indptr", 1, "(n + 1,)")?;
-        let i = array::<i64>(indices, "indices", 1, "(nnz,)")?;
-        let d = array::<f64>(data, "data", 1, "(nnz,)")?;
+        let (p, i, d) = compressed(indptr, indices, data)?;
         let (ps, is, ds) = (slice(&p), slice(&i), slice(&d));
-        if ps.is_empty() {
-            return Err(PyValueError::new_err(
-                "`indptr` must have n + 1 >= 1 entries, got 0",
-            ));
-        }
         let n = ps.len() - 1;
         let inner = py
             .detach(|| core::SparseCholesky::factor(n, ps, is, ds))
@@ -690,15 +707,8 @@ fn csr_matmul(
     threads: Option<i64>,
 ) -> PyResult<()> {
     let threads = core::check_threads(threads).py()?;
-    let p = array::<i64>(indptr, "indptr", 1, "(nrows + 1,)")?;
-    let i = array::<i64>(indices, "indices", 1, "(nnz,)")?;
-    let d = array::<f64>(data, "data", 1, "(nnz,)")?;
+    let (p, i, d) = compressed(indptr, indices, data)?;
     let (ps, is, ds) = (slice(&p), slice(&i), slice(&d));
-    if ps.is_empty() {
-        return Err(PyValueError::new_err(
-            "`indptr` must have nrows + 1 >= 1 entries, got 0",
-        ));
-    }
     let nrows = ps.len() - 1;
     let mut w = block_mut(out, "out", nrows)?;
     let r = w.shape()[0];
