@@ -6,7 +6,7 @@ import hkmatch
 import numpy as np
 import pytest
 from conftest import K_FIGURE, icosphere
-from hkmatch import fmap, landmarks
+from hkmatch import _core, fmap, landmarks
 from hkmatch.propagation import Problem as _Problem
 from hkmatch.propagation import pointwise as _pointwise
 
@@ -248,3 +248,28 @@ def test_landmark_descriptors_are_the_scaled_heat_kernel_columns(small_sphere):
     phi, lam = spec.evecs, spec.evals
     want = np.einsum("k,ak,bk->ab", np.exp(-0.05 * lam), phi[ids], phi)
     np.testing.assert_allclose(hk[1], want, rtol=1e-12, atol=1e-15)
+
+
+def test_orientation_operators_core_is_thread_independent_and_checks_input(small_sphere):
+    s = small_sphere
+    spec = s.spectrum(20)
+    F, _, _ = fmap._face_frame(s)
+    f = np.ascontiguousarray(spec.evecs[:, 3:6] + 0.3 * s.V_normalized)
+    one = _core.orientation_operators(F, spec.evecs, f, 10, threads=1)
+    three = _core.orientation_operators(F, spec.evecs, f, 10, threads=3)
+    np.testing.assert_array_equal(one, three)
+    np.testing.assert_array_equal(one, fmap.orientation_operators(s, spec, f, 10))
+    with pytest.raises(ValueError, match=r"`k` must be in 1..=20"):
+        _core.orientation_operators(F, spec.evecs, f, 21)
+    bad = F.copy()
+    bad[3, 1] = s.n_vertices
+    with pytest.raises(ValueError, match=f"vertex id {s.n_vertices}"):
+        _core.orientation_operators(bad, spec.evecs, f, 10)
+    with pytest.raises(ValueError, match=r"`descriptors` must have one row per eigenvector row"):
+        _core.orientation_operators(F, spec.evecs, f[:-1], 10)
+    with pytest.raises(ValueError, match=r"`faces` must have shape \(m, 3\)"):
+        _core.orientation_operators(np.ascontiguousarray(F[:, :2]), spec.evecs, f, 10)
+    nan = f.copy()
+    nan[7, 2] = np.nan
+    with pytest.raises(ValueError, match=r"`descriptors` must be finite"):
+        _core.orientation_operators(F, spec.evecs, nan, 10)

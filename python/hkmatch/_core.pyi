@@ -152,6 +152,19 @@ class Cholesky:
     ) -> None:
         """``out = a · A⁻¹ (mass · y1) + b · y1 + c · y0`` row by row, blocks (r, n)."""
 
+def orientation_operators(
+    faces: NDArray[np.int64],
+    evecs: NDArray[np.float64],
+    descriptors: NDArray[np.float64],
+    k: int,
+    threads: int | None = None,
+) -> NDArray[np.float64]:
+    """Reduced orientation operators ``(d, k, k)`` of descriptor columns.
+
+    ``(1/6) Σ_faces u_f ⊗ Σ_c (f(v_{c−1}) − f(v_{c+1})) φ(v_c)`` with ``u_f = Σ_c φ(v_c)``,
+    faces wound along their outward normals; the same for any thread count.
+    """
+
 def csr_matmul(
     indptr: NDArray[np.int64],
     indices: NDArray[np.int64],

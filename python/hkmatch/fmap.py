@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from . import _core, _threads
 from .shape import Shape, Spectrum, outward_normals
 
 __all__ = [
@@ -54,8 +55,6 @@ W_ORIENTATION = 0.01
 WKS_ENERGIES = 100
 WKS_EVERY = 5
 WKS_SIGMA = 7.0
-#: values (faces × descriptors × k) per block of the operator assembly (32 MiB)
-_BLOCK_VALUES = 1 << 22
 
 
 def _face_frame(shape: Shape) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -89,8 +88,11 @@ def orientation_operators(
     v_2`` in the order of its outward normal, ``⟨n × ∇f, ∇g⟩ = Σ_c (f(v_{c−1}) −
     f(v_{c+1})) g(v_c) / (2A)``, so the operator is
     ``(1/6) Σ_faces u_f ⊗ Σ_c (f(v_{c−1}) − f(v_{c+1})) φ(v_c)`` with ``u_f = Σ_c φ(v_c)``:
-    a small matrix product per face and one GEMM per block of faces, no gradients.
-    (The per-face gradient computation is the test oracle.)
+    no gradients.  The Rust core (``_core.orientation_operators``) forms each face's
+    two vectors from the gathered eigenvector rows and adds ``Uᵀ Y`` over fixed
+    blocks of faces, in parallel on the thread budget of the enclosing
+    ``match(threads=...)``, the same for any thread count.  (The per-face gradient
+    computation is the test oracle.)
 
     Parameters
     ----------
@@ -107,22 +109,13 @@ def orientation_operators(
     (d, k, k) float64
     """
     F, _, _ = _face_frame(shape)
-    Phi = spectrum.evecs[:, :k]
-    D = np.asarray(descriptors, dtype=np.float64)
-    d = D.shape[1]
-    ops = np.zeros((d, k, k))
-    block = max(1024, _BLOCK_VALUES // max(1, d * k))
-    for a in range(0, len(F), block):
-        Fb = F[a : a + block]
-        P = np.stack([Phi[Fb[:, c]] for c in range(3)], axis=1)  # (f, 3, k)
-        Dv = np.stack([D[Fb[:, c]] for c in range(3)], axis=1)  # (f, 3, d)
-        coef = Dv[:, [2, 0, 1], :] - Dv[:, [1, 2, 0], :]  # f(v_{c-1}) - f(v_{c+1})
-        Y = np.matmul(coef.transpose(0, 2, 1), P)  # (f, d, k)
-        U = P.sum(axis=1)  # (f, k)
-        # Σ_f U[f, a] Y[f, d, b] as one GEMM
-        ops += (U.T @ Y.reshape(len(Fb), d * k)).reshape(k, d, k).transpose(1, 0, 2)
-    ops /= 6.0
-    return ops
+    return _core.orientation_operators(
+        np.ascontiguousarray(F, dtype=np.int64),
+        np.ascontiguousarray(spectrum.evecs, dtype=np.float64),
+        np.ascontiguousarray(descriptors, dtype=np.float64),
+        int(k),
+        threads=_threads.current(),
+    )
 
 
 def landmark_descriptors(

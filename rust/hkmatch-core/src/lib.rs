@@ -7,6 +7,7 @@
 
 pub mod cholesky;
 pub mod error;
+pub mod fmap;
 pub mod geodesic;
 pub mod hkm;
 pub mod l2;
@@ -15,6 +16,7 @@ pub mod pool;
 
 pub use cholesky::{csr_matmul, SparseCholesky};
 pub use error::{CoreError, Result};
+pub use fmap::orientation_operators;
 pub use geodesic::{pair_geodesic, EdgeGraph};
 pub use hkm::{heat_kernel_map, landmark_energies, propagate, Spectrum};
 pub use l2::{l2_descend, l2_nearest};

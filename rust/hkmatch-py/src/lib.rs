@@ -3,9 +3,9 @@
 
 use hkmatch_core as core;
 use hkmatch_core::{CoreError, Spectrum};
-use numpy::ndarray::Array2;
+use numpy::ndarray::{Array2, Array3};
 use numpy::prelude::*;
-use numpy::{PyArray1, PyArray2, PyArrayDyn, PyReadonlyArrayDyn, PyUntypedArray};
+use numpy::{PyArray1, PyArray2, PyArray3, PyArrayDyn, PyReadonlyArrayDyn, PyUntypedArray};
 use pyo3::exceptions::{PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
 
@@ -721,6 +721,62 @@ fn csr_matmul(
         .py()
 }
 
+/// Reduced orientation operators ``Φᵀ M (g ↦ ⟨n × ∇f, ∇g⟩) Φ`` of descriptor columns.
+///
+/// With the lumped face mass the operator of ``f`` is
+/// ``(1/6) Σ_faces u_f ⊗ Σ_c (f(v_{c−1}) − f(v_{c+1})) φ(v_c)``, ``u_f = Σ_c φ(v_c)``.
+///
+/// Parameters
+/// ----------
+/// faces : (m, 3) int64
+///     Faces wound along their outward normals.
+/// evecs : (n, k0) float64
+///     Eigenvectors; the first ``k`` columns are the basis.
+/// descriptors : (n, d) float64
+/// k : int
+/// threads : int, optional
+///
+/// Returns
+/// -------
+/// (d, k, k) float64
+///     The same for any thread count.
+#[pyfunction]
+#[pyo3(signature = (faces, evecs, descriptors, k, threads=None))]
+fn orientation_operators<'py>(
+    py: Python<'py>,
+    faces: &Bound<'py, PyAny>,
+    evecs: &Bound<'py, PyAny>,
+    descriptors: &Bound<'py, PyAny>,
+    k: usize,
+    threads: Option<i64>,
+) -> PyResult<Bound<'py, PyArray3<f64>>> {
+    let threads = core::check_threads(threads).py()?;
+    let f = array::<i64>(faces, "faces", 2, "(m, 3)")?;
+    let ev = array::<f64>(evecs, "evecs", 2, "(n, k0)")?;
+    let de = array::<f64>(descriptors, "descriptors", 2, "(n, d)")?;
+    if f.shape()[1] != 3 {
+        return Err(PyValueError::new_err(format!(
+            "`faces` must have shape (m, 3), got {}",
+            shape_str(f.shape())
+        )));
+    }
+    let (n, k0) = (ev.shape()[0], ev.shape()[1]);
+    if de.shape()[0] != n {
+        return Err(PyValueError::new_err(format!(
+            "`descriptors` must have one row per eigenvector row ({n}), got shape {}",
+            shape_str(de.shape())
+        )));
+    }
+    let d = de.shape()[1];
+    let (fs, es, ds) = (slice(&f), slice(&ev), slice(&de));
+    let out = py
+        .detach(|| core::orientation_operators(fs, es, n, k0, k, ds, d, threads))
+        .py()?;
+    let arr = Array3::from_shape_vec((d, k, k), out)
+        .map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
+    Ok(arr.into_pyarray(py))
+}
+
 /// Rust core of hkmatch (exact L∞ and L2 search, heat-kernel maps, landmark search, geodesics).
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
@@ -733,6 +789,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(propagate, m)?)?;
     m.add_function(wrap_pyfunction!(pair_geodesic, m)?)?;
     m.add_function(wrap_pyfunction!(csr_matmul, m)?)?;
+    m.add_function(wrap_pyfunction!(orientation_operators, m)?)?;
     m.add_class::<Cholesky>()?;
     Ok(())
 }
