@@ -20,6 +20,7 @@ __all__ = [
     "l2_nearest",
     "landmark_energies",
     "linf_nearest",
+    "orientation_operators",
     "pair_geodesic",
     "propagate",
 ]
