@@ -2,6 +2,7 @@
 //! the landmark energies and the dense-map propagation built on them.
 
 use std::collections::BTreeMap;
+use std::sync::Mutex;
 
 use rayon::prelude::*;
 
@@ -282,22 +283,98 @@ pub fn landmark_energies(
     }
     let groups: Vec<(&[usize], Vec<usize>)> = groups.into_iter().collect();
     crate::pool::run_in_pool(threads, || {
+        // Large targets: every tree is built on one shared locality order, from the
+        // columns of each distinct target landmark (and the HKS block) embedded once,
+        // in leaf order, and copied into buffers reused from tree to tree.
+        let order = (groups.len() > 1 && tgt.n > ORDER_MIN_POINTS).then(|| {
+            let o = spectral_order(tgt, kk);
+            let rows: Vec<usize> = o.iter().map(|&i| i as usize).collect();
+            (o, rows)
+        });
+        let columns: Option<BTreeMap<usize, Vec<f64>>> = match &order {
+            Some((_, rows)) => {
+                let mut ids: Vec<usize> = groups
+                    .iter()
+                    .flat_map(|(tl, _)| tl.iter().copied())
+                    .collect();
+                ids.sort_unstable();
+                ids.dedup();
+                let mut jobs: Vec<Option<usize>> = ids.into_iter().map(Some).collect();
+                if hks {
+                    jobs.push(None); // the HKS block, keyed usize::MAX
+                }
+                if jobs.len() * tgt.n * times.len() <= COLUMN_VALUES {
+                    Some(
+                        jobs.par_iter()
+                            .map(|&p| {
+                                let lm: Vec<usize> = p.into_iter().collect();
+                                let c = embed(tgt, kk, times, &lm, p.is_none(), Some(rows))?;
+                                check_finite("tgt_evecs", &c)?;
+                                Ok((p.unwrap_or(usize::MAX), c))
+                            })
+                            .collect::<Result<_>>()?,
+                    )
+                } else {
+                    None
+                }
+            }
+            None => None,
+        };
+        let nt = times.len();
+        let buffers: Mutex<Vec<Vec<f64>>> = Mutex::new(Vec::new());
+        let tree_energies = |tree: &LinfTree, members: &[usize]| -> Result<Vec<(usize, f64)>> {
+            members
+                .par_iter()
+                .map(|&r| {
+                    let phi_s = embed(src, kk, times, &cands[r].0, hks, Some(&sample_ids))?;
+                    check_finite("src_evecs", &phi_s)?;
+                    let (_, dist) = tree.query(&phi_s);
+                    Ok((r, dist.iter().fold(0.0, |acc, d| acc + d * d)))
+                })
+                .collect()
+        };
         let per_group: Vec<Result<Vec<(usize, f64)>>> = groups
             .par_iter()
             .map(|(tl, members)| {
-                let phi_t = embed(tgt, kk, times, tl, hks, None)?;
-                check_finite("tgt_evecs", &phi_t)?;
-                let tree = LinfTree::new_unchecked(&phi_t, w, tgt.n);
-                drop(phi_t);
-                members
-                    .par_iter()
-                    .map(|&r| {
-                        let phi_s = embed(src, kk, times, &cands[r].0, hks, Some(&sample_ids))?;
-                        check_finite("src_evecs", &phi_s)?;
-                        let (_, dist) = tree.query(&phi_s);
-                        Ok((r, dist.iter().fold(0.0, |acc, d| acc + d * d)))
-                    })
-                    .collect()
+                let tree = match &order {
+                    Some((o, rows)) => {
+                        let Some(columns) = &columns else {
+                            let phi_t = embed(tgt, kk, times, tl, hks, Some(rows))?;
+                            check_finite("tgt_evecs", &phi_t)?;
+                            let tree = LinfTree::from_leaf_rows(phi_t, w, o.clone());
+                            return tree_energies(&tree, members);
+                        };
+                        let mut phi_t = buffers
+                            .lock()
+                            .map(|mut b| b.pop())
+                            .ok()
+                            .flatten()
+                            .unwrap_or_default();
+                        phi_t.resize(tgt.n * w, 0.0);
+                        let mut blocks: Vec<&[f64]> = tl.iter().map(|p| &columns[p][..]).collect();
+                        if hks {
+                            blocks.push(&columns[&usize::MAX]);
+                        }
+                        phi_t.par_chunks_mut(w).enumerate().for_each(|(r, row)| {
+                            for (dst, b) in row.chunks_exact_mut(nt).zip(&blocks) {
+                                dst.copy_from_slice(&b[r * nt..(r + 1) * nt]);
+                            }
+                        });
+                        LinfTree::from_leaf_rows(phi_t, w, o.clone())
+                    }
+                    None => {
+                        let phi_t = embed(tgt, kk, times, tl, hks, None)?;
+                        check_finite("tgt_evecs", &phi_t)?;
+                        LinfTree::new_unchecked(&phi_t, w, tgt.n)
+                    }
+                };
+                let out = tree_energies(&tree, members);
+                if columns.is_some() {
+                    if let Ok(mut b) = buffers.lock() {
+                        b.push(tree.into_storage());
+                    }
+                }
+                out
             })
             .collect();
         let mut energies = vec![0.0; n_cand];
@@ -308,6 +385,32 @@ pub fn landmark_energies(
         }
         Ok(energies)
     })
+}
+
+/// Above this many target vertices, the target trees of [`landmark_energies`] share
+/// one locality order ([`spectral_order`]) instead of each sorting its own embedding.
+const ORDER_MIN_POINTS: usize = 20_000;
+/// Values (f64) of the target columns [`landmark_energies`] keeps for reuse (1 GiB);
+/// beyond, each tree embeds its own.
+const COLUMN_VALUES: usize = 1 << 27;
+/// Eigenvectors (after the constant one) of the shared locality order.
+const ORDER_EIGENVECTORS: usize = 15;
+
+/// Locality order of a shape's vertices, the same for every landmark set: the kd
+/// order of the biharmonic-like embedding `φ_i(x) / λ_i`, `i = 1..=ORDER_EIGENVECTORS`
+/// (smooth, so nearby vertices are nearby entries and a tree built on this order
+/// has tight boxes in any heat-kernel-map embedding of the shape).
+fn spectral_order(s: &Spectrum<'_>, kk: usize) -> Vec<u32> {
+    let hi = kk.min(ORDER_EIGENVECTORS + 1);
+    let cols: Vec<usize> = (1..hi).filter(|&i| s.evals[i] > 0.0).collect();
+    if cols.is_empty() {
+        return (0..s.n as u32).collect();
+    }
+    let d = cols.len();
+    let rows: Vec<f64> = (0..s.n)
+        .flat_map(|x| cols.iter().map(move |&i| s.evecs[x * s.k + i] / s.evals[i]))
+        .collect();
+    crate::linf::locality_order(&rows, d, s.n)
 }
 
 /// Dense map: for each source vertex (or each id of `query`), the target vertex

@@ -179,6 +179,14 @@ fn kd_order(rows: &[f64], d: usize, idx: &mut [u32], leaf: usize) {
     }
 }
 
+/// A locality order of the `m` rows of `rows` (`m × d`): the leaf order of a kd-tree
+/// with median splits of the widest dimension, leaves of at most `LEAF_SIZE` rows.
+pub(crate) fn locality_order(rows: &[f64], d: usize, m: usize) -> Vec<u32> {
+    let mut idx: Vec<u32> = (0..m as u32).collect();
+    kd_order(rows, d, &mut idx, LEAF_SIZE);
+    idx
+}
+
 /// Dimension of largest spread among the rows `idx` (lowest dimension on ties) and the spread.
 fn widest_dim(rows: &[f64], d: usize, idx: &[u32]) -> (usize, f64) {
     let (lo, hi) = bbox(rows, d, idx);
@@ -190,6 +198,22 @@ fn widest_dim(rows: &[f64], d: usize, idx: &[u32]) -> (usize, f64) {
         }
     }
     best
+}
+
+/// Coordinates sorted by decreasing spread over the `m` rows (stable: lowest dim first
+/// on ties).
+fn spread_order(rows: &[f64], d: usize, m: usize) -> Vec<usize> {
+    let mut lo = vec![f64::INFINITY; d];
+    let mut hi = vec![f64::NEG_INFINITY; d];
+    for r in rows[..m * d].chunks_exact(d) {
+        for j in 0..d {
+            lo[j] = lo[j].min(r[j]);
+            hi[j] = hi[j].max(r[j]);
+        }
+    }
+    let mut dims: Vec<usize> = (0..d).collect();
+    dims.sort_by(|&a, &b| (hi[b] - lo[b]).total_cmp(&(hi[a] - lo[a])).then(a.cmp(&b)));
+    dims
 }
 
 fn bbox(rows: &[f64], d: usize, idx: &[u32]) -> (Vec<f64>, Vec<f64>) {
@@ -239,11 +263,52 @@ impl LinfTree {
     }
 
     pub(crate) fn new_unchecked(data: &[f64], d: usize, m: usize) -> Self {
-        // Coordinates sorted by decreasing spread (stable: lowest dim first on ties).
+        Self::build(data, d, m)
+    }
+
+    /// A tree over points given in leaf order: row `r` of the `m × d` row-major `rows`
+    /// is point `index[r]`, and nearby rows are nearby points (e.g. rows gathered in
+    /// [`locality_order`] of other coordinates of the same points).  No median
+    /// selection and no copy: the rows become the tree's storage (their coordinates
+    /// permuted in place), nodes halve the row range.  Queries are exact for any
+    /// order (every box is the tight box of its points); the order only decides how
+    /// well they prune.  [`LinfTree::into_storage`] gives the buffer back.
+    pub(crate) fn from_leaf_rows(mut rows: Vec<f64>, d: usize, index: Vec<u32>) -> Self {
+        let m = index.len();
+        debug_assert_eq!(rows.len(), m * d);
+        let dims = spread_order(&rows, d, m);
+        rows.par_chunks_mut(d).for_each_init(
+            || vec![0.0f64; d],
+            |tmp, r| {
+                tmp.copy_from_slice(r);
+                for (o, &j) in r.iter_mut().zip(&dims) {
+                    *o = tmp[j];
+                }
+            },
+        );
+        let mut tree = LinfTree {
+            d,
+            dims,
+            points: Vec::new(),
+            index: Vec::new(),
+            nodes: Vec::with_capacity(2 * m / LEAF_SIZE + 2),
+            boxes: Vec::with_capacity((2 * m / LEAF_SIZE + 2) * 2 * d),
+        };
+        let pos: Vec<u32> = (0..m as u32).collect();
+        tree.build_nodes(&rows, &pos, 0);
+        tree.points = rows;
+        tree.index = index;
+        tree
+    }
+
+    /// The tree's point storage (`m × d`), for reuse as a buffer.
+    pub(crate) fn into_storage(self) -> Vec<f64> {
+        self.points
+    }
+
+    fn build(data: &[f64], d: usize, m: usize) -> Self {
         let all: Vec<u32> = (0..m as u32).collect();
-        let (lo, hi) = bbox(data, d, &all);
-        let mut dims: Vec<usize> = (0..d).collect();
-        dims.sort_by(|&a, &b| (hi[b] - lo[b]).total_cmp(&(hi[a] - lo[a])).then(a.cmp(&b)));
+        let dims = spread_order(data, d, m);
         let permuted: Vec<f64> = data
             .par_chunks(d)
             .flat_map_iter(|r| dims.iter().map(move |&j| r[j]))

@@ -419,3 +419,58 @@ fn pair_geodesic_matches_full_dijkstra() {
     assert!(e.to_string().contains("`F` contains vertex id"), "{e}");
     assert!(pair_geodesic(&v, &f, &[0, 1], &[0], None).is_err());
 }
+
+#[test]
+fn landmark_energies_on_a_large_target_match_naive_and_single_trees() {
+    // Above 20,000 target vertices the trees share one locality order and the
+    // landmark columns are embedded once: the energies must not change.
+    let mut rng = Rng(23);
+    let (ns, k) = (300, 7);
+    let (nt, k2) = (24_000, 6);
+    let (es, ls) = spectrum(&mut rng, ns, k);
+    let (et, lt) = spectrum(&mut rng, nt, k2);
+    let src = Spectrum::new(&es, ns, k, &ls, ("src_evecs", "src_evals")).unwrap();
+    let tgt = Spectrum::new(&et, nt, k2, &lt, ("tgt_evecs", "tgt_evals")).unwrap();
+    let times = [0.05, 0.3, 2.0];
+    let sample: Vec<i64> = (0..ns as i64).step_by(11).collect();
+    let sample_u: Vec<usize> = sample.iter().map(|&x| x as usize).collect();
+    let cands: Vec<[(usize, usize); 2]> = vec![
+        [(0, 1), (5, 23_999)],
+        [(3, 1), (5, 23_999)],
+        [(7, 2), (8, 9)],
+        [(0, 9), (8, 2)],
+        [(100, 17_000), (299, 1)],
+    ];
+    let flat: Vec<i64> = cands
+        .iter()
+        .flat_map(|c| c.iter().flat_map(|&(p, q)| [p as i64, q as i64]))
+        .collect();
+    for hks in [false, true] {
+        let got =
+            landmark_energies(&src, &tgt, &times, &flat, 2, Some(&sample), hks, None).unwrap();
+        let one =
+            landmark_energies(&src, &tgt, &times, &flat, 2, Some(&sample), hks, Some(1)).unwrap();
+        assert_eq!(got, one);
+        for (r, c) in cands.iter().enumerate() {
+            // alone, a candidate is one group: its tree is the plain kd-tree
+            let alone = landmark_energies(
+                &src,
+                &tgt,
+                &times,
+                &flat[4 * r..4 * (r + 1)],
+                2,
+                Some(&sample),
+                hks,
+                None,
+            )
+            .unwrap();
+            assert_eq!(alone[0], got[r], "candidate {r}, hks {hks}");
+            let want = naive_energy((&es, k, &ls), (&et, k2, &lt), &times, c, &sample_u, hks);
+            assert!(
+                (got[r] - want).abs() <= 1e-9 * want.abs().max(1e-300),
+                "{r}: {} {want}",
+                got[r]
+            );
+        }
+    }
+}
