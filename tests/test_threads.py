@@ -34,6 +34,29 @@ def test_limit_bounds_blas_and_publishes_the_budget():
         assert _threads.current() is None
 
 
+def test_serial_blas_is_one_thread_inside_and_restored_after_an_error(monkeypatch):
+    before = _blas_threads()
+    with _threads.serial_blas():
+        assert _blas_threads() <= {1}
+        assert _threads.current() is None  # the Rust core keeps its budget
+    assert _blas_threads() == before
+    # refine_map runs its iterations under it and restores BLAS when one fails
+    pair = articulated_pair(600, seed=2)
+    s = hkmatch.Shape(pair.source_V, pair.source_F)
+    t = hkmatch.Shape(pair.target_V, pair.target_F)
+    seen: list[set[int]] = []
+
+    def failing(query, data):
+        seen.append(_blas_threads())
+        raise RuntimeError("search failed")
+
+    monkeypatch.setattr(hkmatch.refine, "_nearest", failing)
+    with pytest.raises(RuntimeError, match="search failed"):
+        hkmatch.refine.refine_map(s, t, pair.truth, k=20)
+    assert seen and seen[0] <= {1}
+    assert _blas_threads() == before
+
+
 @pytest.mark.parametrize("bad", [0, -2, 1.5, True, "2"])
 def test_limit_rejects_bad_budgets(bad):
     with pytest.raises(hkmatch.InputError, match=r"`threads` must be an integer >= 1, got"):

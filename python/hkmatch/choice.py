@@ -31,7 +31,7 @@ import scipy.sparse.linalg as spla
 from scipy.sparse.csgraph import dijkstra
 from scipy.spatial import cKDTree
 
-from . import fmap
+from . import _threads, fmap
 from .propagation import Problem, pointwise
 from .refine import _subsample, read_rows, refine_map
 from .shape import Shape, Spectrum, outward_normals
@@ -379,9 +379,10 @@ def choose(
     sign = (-1 if exclude_identity else 1) if resolve_flips else 0
     # the landmark-free candidate needs the orientation term (it has no energy to
     # rank by) and is left out of symmetry(), whose self-map it would not find
-    evaluated = evaluate_pool(
-        pb, sets, pool, orient, orientation=sign, descriptors=not exclude_identity
-    )
+    with _threads.serial_blas():  # small products between the core's parallel kernels
+        evaluated = evaluate_pool(
+            pb, sets, pool, orient, orientation=sign, descriptors=not exclude_identity
+        )
     for c in evaluated:
         if c.from_landmarks:
             c.energy = float(energies[c.index])

@@ -47,6 +47,7 @@ initial map has chosen, right or wrong.
 
 from __future__ import annotations
 
+import contextlib
 from typing import Any
 
 import numpy as np
@@ -322,26 +323,35 @@ def refine_map(
     T_back: np.ndarray | None = None
 
     sizes = list(range(k0, k, step)) + [k]
-    for it, ki in enumerate(sizes):
-        last = it == len(sizes) - 1
-        # only pairs that land on referenced target vertices inform C
-        ok = target.referenced[T]
-        C = _fit(phi_s[sample[ok], :ki], phi_t[T[ok], :ki], w[ok], subsampled)
-        if it == 0 and orthogonal_init:
-            U, _, Vt = np.linalg.svd(C)
-            C = U @ Vt
-        if T_back is not None:
-            # Φt C' ≈ Φs[T'] and C' ≈ Cᵀ: the mean of both fits
-            C_back = _fit(phi_t[data_it, :ki], phi_s[T_back, :ki], w_back, subsampled)
-            C = 0.5 * (C + C_back.T)
-        if not last:
-            T = data_it[_nearest(phi_s[sample, :ki] @ C, phi_t[data_it, :ki])]
-            if bidirectional:
-                T_back = sample[_nearest(phi_t[data_it, :ki] @ C.T, phi_s[sample, :ki])]
-        elif not subsampled:
-            out[final] = data[_nearest(phi_s[final, :ki] @ C, phi_t[data, :ki])]
-        else:
-            out[final] = _from_samples(
-                source, target, phi_s[:, :ki], phi_t[:, :ki], C, sample, data_it, final
-            )
+    # the iterations alternate small products with the core's searches: one BLAS
+    # thread for them (the last step's large product gets the budget back)
+    serial = contextlib.ExitStack()
+    serial.enter_context(_threads.serial_blas())
+    try:
+        for it, ki in enumerate(sizes):
+            last = it == len(sizes) - 1
+            if last:
+                serial.close()
+            # only pairs that land on referenced target vertices inform C
+            ok = target.referenced[T]
+            C = _fit(phi_s[sample[ok], :ki], phi_t[T[ok], :ki], w[ok], subsampled)
+            if it == 0 and orthogonal_init:
+                U, _, Vt = np.linalg.svd(C)
+                C = U @ Vt
+            if T_back is not None:
+                # Φt C' ≈ Φs[T'] and C' ≈ Cᵀ: the mean of both fits
+                C_back = _fit(phi_t[data_it, :ki], phi_s[T_back, :ki], w_back, subsampled)
+                C = 0.5 * (C + C_back.T)
+            if not last:
+                T = data_it[_nearest(phi_s[sample, :ki] @ C, phi_t[data_it, :ki])]
+                if bidirectional:
+                    T_back = sample[_nearest(phi_t[data_it, :ki] @ C.T, phi_s[sample, :ki])]
+            elif not subsampled:
+                out[final] = data[_nearest(phi_s[final, :ki] @ C, phi_t[data, :ki])]
+            else:
+                out[final] = _from_samples(
+                    source, target, phi_s[:, :ki], phi_t[:, :ki], C, sample, data_it, final
+                )
+    finally:
+        serial.close()
     return out
