@@ -211,16 +211,37 @@ def test_descriptor_fit_recovers_a_permuted_copy(figure_source, figure_permuted)
     )
 
 
+def test_fit_sets_is_fit_of_every_set(figure_source, figure_permuted):
+    """Sets sharing landmarks share their columns' operators, and give fit()'s maps exactly."""
+    tgt, truth = figure_permuted
+    pb = _Problem(figure_source, tgt, K_FIGURE, 16, None)
+    t = fmap.descriptor_times(pb.times)
+    src_lm = np.array([2, 1019, 1160, 1989])
+    sets = [
+        np.stack([src_lm, truth[src_lm]], axis=1),
+        np.stack([src_lm, truth[src_lm[[1, 0, 2, 3]]]], axis=1),  # two target landmarks swapped
+        np.stack([src_lm[:3], truth[src_lm[:3]]], axis=1),  # a subset
+        np.stack([src_lm[::-1], truth[src_lm[::-1]]], axis=1),  # another column order
+    ]
+    for sign in (1, -1, 0):
+        got = fmap.fit_sets(figure_source, tgt, pb.ss, pb.ts, sets, t, orientation=sign)
+        assert len(got) == len(sets)
+        for lm, C in zip(sets, got):
+            want = fmap.fit(figure_source, tgt, pb.ss, pb.ts, lm, t, orientation=sign)
+            np.testing.assert_array_equal(C, want)
+    assert fmap.fit_sets(figure_source, tgt, pb.ss, pb.ts, [], t) == []
+
+
 def test_match_reports_the_descriptor_candidate(figure_source, figure_permuted, monkeypatch):
     """When every landmark fit is useless the landmark-free candidate wins, and says so."""
     from hkmatch import choice
 
     tgt, truth = figure_permuted
 
-    def useless(source, target, ss, ts, landmarks, times, *, k=fmap.FIT_K, orientation=1):
-        return np.zeros((k, k))  # every vertex collapses onto one target vertex
+    def useless(source, target, ss, ts, sets, times, *, k=fmap.FIT_K, orientation=1):
+        return [np.zeros((k, k)) for _ in sets]  # every vertex collapses onto one target vertex
 
-    monkeypatch.setattr(choice.fmap, "fit", useless)
+    monkeypatch.setattr(choice.fmap, "fit_sets", useless)
     m = hkmatch.match(figure_source, tgt, k=K_FIGURE)
     assert m.origin == "descriptors"
     err = float(np.mean(hkmatch.geodesic_error(tgt, m.map, truth)))

@@ -319,10 +319,10 @@ def evaluate_pool(
     # the coarse refinement reads the initial map on its samples only (every iteration
     # but the last; the last starts from the samples' images): map just those
     rows = read_rows(pb.src, pb.s_ids, len(pb.t_ids), POOL_REFINE_VERTICES)
-    fits = [
-        (r, fmap.fit(pb.src, pb.tgt, pb.ss, pb.ts, sets[r], t_desc, orientation=orientation))
-        for r in pool
-    ]
+    Cs = fmap.fit_sets(
+        pb.src, pb.tgt, pb.ss, pb.ts, [sets[r] for r in pool], t_desc, orientation=orientation
+    )
+    fits = list(zip(pool, Cs))
     if descriptors and orientation:
         ws = fmap.wave_kernel_signature(pb.ss)
         wt = fmap.wave_kernel_signature(pb.ts)

@@ -29,6 +29,8 @@ densely, which is cheap for the ``k`` of this coarse fit (``FIT_K``).
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from . import _core, _threads
@@ -37,6 +39,7 @@ from .shape import Shape, Spectrum, outward_normals
 __all__ = [
     "fit",
     "fit_descriptors",
+    "fit_sets",
     "landmark_descriptors",
     "orientation_operators",
     "wave_kernel_signature",
@@ -160,9 +163,9 @@ def wave_kernel_signature(spectrum: Spectrum) -> np.ndarray:
     ll = np.log(lam[pos])
     e = np.linspace(ll.min(), ll.max(), WKS_ENERGIES)
     sigma = WKS_SIGMA * (e[1] - e[0]) if ll.max() > ll.min() else 1.0
-    g = np.exp(-((e[:, None] - ll[None, :]) ** 2) / (2.0 * sigma**2))  # (E, k')
-    wks = (spectrum.evecs[:, pos] ** 2) @ (g / g.sum(axis=1, keepdims=True)).T
-    return np.ascontiguousarray(wks[:, ::WKS_EVERY])
+    e = e[::WKS_EVERY]  # the kept energies (σ stays that of the full grid)
+    g = np.exp(-((e[:, None] - ll[None, :]) ** 2) / (2.0 * sigma**2))  # (E', k')
+    return (spectrum.evecs[:, pos] ** 2) @ (g / g.sum(axis=1, keepdims=True)).T
 
 
 def fit(
@@ -203,6 +206,75 @@ def fit(
     return fit_descriptors(source, target, ss, ts, Ds, Dt, k=k, orientation=orientation)
 
 
+def _scaled(ms: np.ndarray, Ds: np.ndarray, Dt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Both descriptor sets, each column pair divided by the source column's M-norm."""
+    norm = np.sqrt(np.einsum("i,ij,ij->j", ms, Ds, Ds))
+    norm[norm == 0] = 1.0
+    return Ds / norm, Dt / norm
+
+
+def fit_sets(
+    source: Shape,
+    target: Shape,
+    ss: Spectrum,
+    ts: Spectrum,
+    sets: list[np.ndarray],
+    times: np.ndarray,
+    *,
+    k: int = FIT_K,
+    orientation: int = 1,
+) -> list[np.ndarray]:
+    """:func:`fit` of every landmark set of ``sets``, the same maps at a fraction of the cost.
+
+    Landmark sets of one pool share most of their landmarks, and the orientation
+    operator of a descriptor column depends only on that column: the heat kernel of
+    one source landmark at one time (scaled by its own M-norm) on the source, and on
+    the target the heat kernel of one target landmark scaled by its source
+    partner's.  Each distinct column's operator is computed once, in one call per
+    shape, and shared by every set that has it.
+    """
+    kk = int(min(k, ss.k, ts.k))
+    ms = source.laplacian()[1].diagonal()
+    descr = []
+    s_cols: dict[tuple[int, int], np.ndarray] = {}
+    t_cols: dict[tuple[int, int, int], np.ndarray] = {}
+    for lm in sets:
+        lm = np.asarray(lm, dtype=np.int64).reshape(-1, 2)
+        Ds = landmark_descriptors(source, ss, lm[:, 0], times)
+        Dt = landmark_descriptors(target, ts, lm[:, 1], times)
+        Xs, Xt = _scaled(ms, Ds, Dt)
+        L = len(lm)
+        # column j·L + l: time j of landmark pair l (landmark_descriptors)
+        keys_s = [(int(lm[c % L, 0]), c // L) for c in range(Xs.shape[1])]
+        keys_t = [(int(lm[c % L, 0]), int(lm[c % L, 1]), c // L) for c in range(Xt.shape[1])]
+        for c, key in enumerate(keys_s):
+            s_cols.setdefault(key, Xs[:, c])
+        for c, key in enumerate(keys_t):
+            t_cols.setdefault(key, Xt[:, c])
+        descr.append((Ds, Dt, keys_s, keys_t))
+    ops: tuple[dict[Any, np.ndarray], dict[Any, np.ndarray]] = ({}, {})
+    if orientation:
+        for shape, spec, cols, out in ((source, ss, s_cols, ops[0]), (target, ts, t_cols, ops[1])):
+            keys = list(cols)
+            if keys:
+                stacked = np.stack([cols[c] for c in keys], axis=1)
+                out.update(zip(keys, orientation_operators(shape, spec, stacked, kk)))
+    fits = []
+    for Ds, Dt, keys_s, keys_t in descr:
+        given = None
+        if orientation:
+            given = (
+                np.stack([ops[0][c] for c in keys_s]),
+                np.stack([ops[1][c] for c in keys_t]),
+            )
+        fits.append(
+            fit_descriptors(
+                source, target, ss, ts, Ds, Dt, k=k, orientation=orientation, operators=given
+            )
+        )
+    return fits
+
+
 def fit_descriptors(
     source: Shape,
     target: Shape,
@@ -213,6 +285,7 @@ def fit_descriptors(
     *,
     k: int = FIT_K,
     orientation: int = 1,
+    operators: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> np.ndarray:
     """Functional map ``C`` (``k × k``) carrying the descriptors ``Dt`` to ``Ds``.
 
@@ -221,7 +294,9 @@ def fit_descriptors(
     column ``j`` of one corresponding to column ``j`` of the other (the heat
     kernels of landmark pairs in :func:`fit`; wave kernel signatures for the
     landmark-free candidate of the flip and part-swap choice).  Each column pair is
-    scaled by the source column's M-norm.
+    scaled by the source column's M-norm.  ``operators``: the orientation operators
+    ``(Os, Ot)`` of the scaled columns when the caller has them
+    (:func:`fit_sets`); computed here otherwise.
 
     Returns
     -------
@@ -231,9 +306,7 @@ def fit_descriptors(
     k = int(min(k, ss.k, ts.k))
     ms = source.laplacian()[1].diagonal()
     mt = target.laplacian()[1].diagonal()
-    norm = np.sqrt(np.einsum("i,ij,ij->j", ms, Ds, Ds))
-    norm[norm == 0] = 1.0
-    Ds, Dt = Ds / norm, Dt / norm
+    Ds, Dt = _scaled(ms, Ds, Dt)
     As = ss.evecs[:, :k].T @ (ms[:, None] * Ds)  # (k, d)
     At = ts.evecs[:, :k].T @ (mt[:, None] * Dt)
     eye = np.eye(k)
@@ -245,8 +318,11 @@ def fit_descriptors(
     lap = ((lt[None, :] - ls[:, None]) / top) ** 2  # (C Λt − Λs C)_ab = C_ab (lt_b − ls_a)
     H += W_LAPLACIAN * As.shape[1] * np.diag(lap.reshape(-1, order="F"))
     if orientation:
-        Os = orientation_operators(source, ss, Ds, k)
-        Ot = orientation_operators(target, ts, Dt, k)
+        if operators is None:
+            Os = orientation_operators(source, ss, Ds, k)
+            Ot = orientation_operators(target, ts, Dt, k)
+        else:
+            Os, Ot = operators
         scale = float(np.mean([np.linalg.norm(o) for o in Os])) or 1.0
         # ‖C Ot − s Os C‖²: (Ot Otᵀ ⊗ I) + (I ⊗ OsᵀOs) − s (Ot ⊗ Os + (Ot ⊗ Os)ᵀ)
         TT = np.einsum("dab,dcb->ac", Ot, Ot)
