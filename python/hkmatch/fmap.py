@@ -29,8 +29,6 @@ densely, which is cheap for the ``k`` of this coarse fit (``FIT_K``).
 
 from __future__ import annotations
 
-from typing import Any
-
 import numpy as np
 
 from . import _core, _threads
@@ -236,8 +234,8 @@ def fit_sets(
     kk = int(min(k, ss.k, ts.k))
     ms = source.laplacian()[1].diagonal()
     descr = []
-    s_cols: dict[tuple[int, int], np.ndarray] = {}
-    t_cols: dict[tuple[int, int, int], np.ndarray] = {}
+    s_cols: dict[tuple[int, ...], np.ndarray] = {}
+    t_cols: dict[tuple[int, ...], np.ndarray] = {}
     for lm in sets:
         lm = np.asarray(lm, dtype=np.int64).reshape(-1, 2)
         Ds = landmark_descriptors(source, ss, lm[:, 0], times)
@@ -247,12 +245,12 @@ def fit_sets(
         # column j·L + l: time j of landmark pair l (landmark_descriptors)
         keys_s = [(int(lm[c % L, 0]), c // L) for c in range(Xs.shape[1])]
         keys_t = [(int(lm[c % L, 0]), int(lm[c % L, 1]), c // L) for c in range(Xt.shape[1])]
-        for c, key in enumerate(keys_s):
-            s_cols.setdefault(key, Xs[:, c])
-        for c, key in enumerate(keys_t):
-            t_cols.setdefault(key, Xt[:, c])
+        for c, ks in enumerate(keys_s):
+            s_cols.setdefault(ks, Xs[:, c])
+        for c, kt in enumerate(keys_t):
+            t_cols.setdefault(kt, Xt[:, c])
         descr.append((Ds, Dt, keys_s, keys_t))
-    ops: tuple[dict[Any, np.ndarray], dict[Any, np.ndarray]] = ({}, {})
+    ops: tuple[dict[tuple[int, ...], np.ndarray], dict[tuple[int, ...], np.ndarray]] = ({}, {})
     if orientation:
         for shape, spec, cols, out in ((source, ss, s_cols, ops[0]), (target, ts, t_cols, ops[1])):
             keys = list(cols)
