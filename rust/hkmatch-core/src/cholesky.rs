@@ -334,19 +334,27 @@ pub fn csr_matmul(
     if nrows == 0 || r == 0 {
         return Ok(());
     }
-    let cols_per_task = 8usize;
+    // Columns in tasks of COLS; within a task one pass over the rows serves all its
+    // columns (the matrix is read once per task, not once per column). Each output
+    // is the same sum in the same order as a column-by-column product.
+    const COLS: usize = 8;
     run_in_pool(threads, || {
-        out.par_chunks_mut(nrows * cols_per_task)
-            .zip(y.par_chunks(ncols_a * cols_per_task))
+        out.par_chunks_mut(nrows * COLS)
+            .zip(y.par_chunks(ncols_a * COLS))
             .for_each(|(oc, yc)| {
-                for (ocol, ycol) in oc.chunks_mut(nrows).zip(yc.chunks(ncols_a)) {
-                    for (i, o) in ocol.iter_mut().enumerate() {
-                        let (lo, hi) = (indptr[i] as usize, indptr[i + 1] as usize);
-                        let mut acc = 0.0;
-                        for k in lo..hi {
-                            acc += data[k] * ycol[indices[k] as usize];
+                let nc = yc.len() / ncols_a;
+                let ycols: Vec<&[f64]> = yc.chunks_exact(ncols_a).collect();
+                for i in 0..nrows {
+                    let (lo, hi) = (indptr[i] as usize, indptr[i + 1] as usize);
+                    let mut acc = [0.0f64; COLS];
+                    for k in lo..hi {
+                        let (a, j) = (data[k], indices[k] as usize);
+                        for (s, col) in acc.iter_mut().zip(&ycols) {
+                            *s += a * col[j];
                         }
-                        *o = acc;
+                    }
+                    for (c, &s) in acc.iter().enumerate().take(nc) {
+                        oc[c * nrows + i] = s;
                     }
                 }
             });
