@@ -283,7 +283,7 @@ pub fn landmark_energies(
     }
     let groups: Vec<(&[usize], Vec<usize>)> = groups.into_iter().collect();
     crate::pool::run_in_pool(threads, || {
-        // Large targets: every tree is built on one shared locality order, from the
+        // Larger targets: every tree is built on one shared locality order, from the
         // columns of each distinct target landmark (and the HKS block) embedded once,
         // in leaf order, and copied into buffers reused from tree to tree.
         let order = (groups.len() > 1 && tgt.n > ORDER_MIN_POINTS).then(|| {
@@ -388,8 +388,10 @@ pub fn landmark_energies(
 }
 
 /// Above this many target vertices, the target trees of [`landmark_energies`] share
-/// one locality order ([`spectral_order`]) instead of each sorting its own embedding.
-const ORDER_MIN_POINTS: usize = 20_000;
+/// one locality order ([`spectral_order`]) instead of each sorting its own embedding
+/// (the 64 sets of a match, all one-landmark energies: SCAPE, 12.5k vertices,
+/// 1.62 -> 0.27 s; faust_r, 5k, 0.83 -> 0.21 s; the same energies).
+const ORDER_MIN_POINTS: usize = 2_000;
 /// Values (f64) of the target columns [`landmark_energies`] keeps for reuse (1 GiB);
 /// beyond, each tree embeds its own.
 const COLUMN_VALUES: usize = 1 << 27;

@@ -422,7 +422,7 @@ fn pair_geodesic_matches_full_dijkstra() {
 
 #[test]
 fn landmark_energies_on_a_large_target_match_naive_and_single_trees() {
-    // Above 20,000 target vertices the trees share one locality order and the
+    // Above 2,000 target vertices the trees share one locality order and the
     // landmark columns are embedded once: the energies must not change.
     let mut rng = Rng(23);
     let (ns, k) = (300, 7);
