@@ -262,8 +262,16 @@ impl LinfTree {
         Ok(Self::new_unchecked(data, d, m))
     }
 
-    pub(crate) fn new_unchecked(data: &[f64], d: usize, m: usize) -> Self {
-        Self::build(data, d, m)
+    /// No nodes or points yet: room for a tree of `m` points, coordinates in `dims` order.
+    fn empty(d: usize, dims: Vec<usize>, m: usize) -> Self {
+        LinfTree {
+            d,
+            dims,
+            points: Vec::new(),
+            index: Vec::new(),
+            nodes: Vec::with_capacity(2 * m / LEAF_SIZE + 2),
+            boxes: Vec::with_capacity((2 * m / LEAF_SIZE + 2) * 2 * d),
+        }
     }
 
     /// A tree over points given in leaf order: row `r` of the `m × d` row-major `rows`
@@ -286,14 +294,7 @@ impl LinfTree {
                 }
             },
         );
-        let mut tree = LinfTree {
-            d,
-            dims,
-            points: Vec::new(),
-            index: Vec::new(),
-            nodes: Vec::with_capacity(2 * m / LEAF_SIZE + 2),
-            boxes: Vec::with_capacity((2 * m / LEAF_SIZE + 2) * 2 * d),
-        };
+        let mut tree = Self::empty(d, dims, m);
         let pos: Vec<u32> = (0..m as u32).collect();
         tree.build_nodes(&rows, &pos, 0);
         tree.points = rows;
@@ -306,21 +307,14 @@ impl LinfTree {
         self.points
     }
 
-    fn build(data: &[f64], d: usize, m: usize) -> Self {
+    pub(crate) fn new_unchecked(data: &[f64], d: usize, m: usize) -> Self {
         let all: Vec<u32> = (0..m as u32).collect();
         let dims = spread_order(data, d, m);
         let permuted: Vec<f64> = data
             .par_chunks(d)
             .flat_map_iter(|r| dims.iter().map(move |&j| r[j]))
             .collect();
-        let mut tree = LinfTree {
-            d,
-            dims,
-            points: Vec::new(),
-            index: Vec::new(),
-            nodes: Vec::with_capacity(2 * m / LEAF_SIZE + 2),
-            boxes: Vec::with_capacity((2 * m / LEAF_SIZE + 2) * 2 * d),
-        };
+        let mut tree = Self::empty(d, dims, m);
         let mut idx = all;
         kd_order(&permuted, d, &mut idx, LEAF_SIZE);
         // `kd_order` and the node structure below use the same rule (median split of

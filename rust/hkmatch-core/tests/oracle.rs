@@ -241,6 +241,56 @@ fn naive_energy(
     dist.iter().map(|d| d * d).sum()
 }
 
+/// Flattened `(c, 2, 2)` candidate ids, as `landmark_energies` takes them.
+fn flat_pairs(cands: &[[(usize, usize); 2]]) -> Vec<i64> {
+    cands
+        .iter()
+        .flat_map(|c| c.iter().flat_map(|&(p, q)| [p as i64, q as i64]))
+        .collect()
+}
+
+/// `landmark_energies` of `cands` on `sample`: the same for 1 thread and the default
+/// pool, and each within 1e-9 of the naive energy.
+fn energies_checked(
+    src: (&[f64], usize, &[f64]),
+    tgt: (&[f64], usize, &[f64]),
+    times: &[f64],
+    cands: &[[(usize, usize); 2]],
+    sample: &[i64],
+    hks: bool,
+) -> Vec<f64> {
+    let s = Spectrum::new(
+        src.0,
+        src.0.len() / src.1,
+        src.1,
+        src.2,
+        ("src_evecs", "src_evals"),
+    )
+    .unwrap();
+    let t = Spectrum::new(
+        tgt.0,
+        tgt.0.len() / tgt.1,
+        tgt.1,
+        tgt.2,
+        ("tgt_evecs", "tgt_evals"),
+    )
+    .unwrap();
+    let flat = flat_pairs(cands);
+    let got = landmark_energies(&s, &t, times, &flat, 2, Some(sample), hks, None).unwrap();
+    let one = landmark_energies(&s, &t, times, &flat, 2, Some(sample), hks, Some(1)).unwrap();
+    assert_eq!(got, one);
+    let sample_u: Vec<usize> = sample.iter().map(|&x| x as usize).collect();
+    for (r, c) in cands.iter().enumerate() {
+        let want = naive_energy(src, tgt, times, c, &sample_u, hks);
+        assert!(
+            (got[r] - want).abs() <= 1e-9 * want.abs().max(1e-300),
+            "{r}: {} {want}",
+            got[r]
+        );
+    }
+    got
+}
+
 #[test]
 fn landmark_energies_and_propagate_match_naive() {
     let mut rng = Rng(5);
@@ -252,7 +302,6 @@ fn landmark_energies_and_propagate_match_naive() {
     let tgt = Spectrum::new(&et, nt, k2, &lt, ("tgt_evecs", "tgt_evals")).unwrap();
     let times = [0.05, 0.2, 1.0, 4.0];
     let sample: Vec<i64> = (0..ns as i64).step_by(7).collect();
-    let sample_u: Vec<usize> = sample.iter().map(|&x| x as usize).collect();
     // 6 candidates with 2 landmark pairs; targets repeat so groups are shared.
     let cands: Vec<[(usize, usize); 2]> = vec![
         [(0, 1), (5, 9)],
@@ -262,24 +311,9 @@ fn landmark_energies_and_propagate_match_naive() {
         [(100, 1), (5, 9)],
         [(399, 349), (0, 0)],
     ];
-    let flat: Vec<i64> = cands
-        .iter()
-        .flat_map(|c| c.iter().flat_map(|&(p, q)| [p as i64, q as i64]))
-        .collect();
+    let flat = flat_pairs(&cands);
     for hks in [false, true] {
-        let got =
-            landmark_energies(&src, &tgt, &times, &flat, 2, Some(&sample), hks, None).unwrap();
-        let one =
-            landmark_energies(&src, &tgt, &times, &flat, 2, Some(&sample), hks, Some(1)).unwrap();
-        assert_eq!(got, one);
-        for (r, c) in cands.iter().enumerate() {
-            let want = naive_energy((&es, k, &ls), (&et, k2, &lt), &times, c, &sample_u, hks);
-            assert!(
-                (got[r] - want).abs() <= 1e-9 * want.abs().max(1e-300),
-                "{r}: {} {want}",
-                got[r]
-            );
-        }
+        energies_checked((&es, k, &ls), (&et, k2, &lt), &times, &cands, &sample, hks);
         // All source vertices when sample is None.
         let full = landmark_energies(&src, &tgt, &times, &flat[..4], 2, None, hks, None).unwrap();
         let all: Vec<usize> = (0..ns).collect();
@@ -433,7 +467,6 @@ fn landmark_energies_on_a_large_target_match_naive_and_single_trees() {
     let tgt = Spectrum::new(&et, nt, k2, &lt, ("tgt_evecs", "tgt_evals")).unwrap();
     let times = [0.05, 0.3, 2.0];
     let sample: Vec<i64> = (0..ns as i64).step_by(11).collect();
-    let sample_u: Vec<usize> = sample.iter().map(|&x| x as usize).collect();
     let cands: Vec<[(usize, usize); 2]> = vec![
         [(0, 1), (5, 23_999)],
         [(3, 1), (5, 23_999)],
@@ -441,36 +474,14 @@ fn landmark_energies_on_a_large_target_match_naive_and_single_trees() {
         [(0, 9), (8, 2)],
         [(100, 17_000), (299, 1)],
     ];
-    let flat: Vec<i64> = cands
-        .iter()
-        .flat_map(|c| c.iter().flat_map(|&(p, q)| [p as i64, q as i64]))
-        .collect();
     for hks in [false, true] {
-        let got =
-            landmark_energies(&src, &tgt, &times, &flat, 2, Some(&sample), hks, None).unwrap();
-        let one =
-            landmark_energies(&src, &tgt, &times, &flat, 2, Some(&sample), hks, Some(1)).unwrap();
-        assert_eq!(got, one);
+        let got = energies_checked((&es, k, &ls), (&et, k2, &lt), &times, &cands, &sample, hks);
         for (r, c) in cands.iter().enumerate() {
             // alone, a candidate is one group: its tree is the plain kd-tree
-            let alone = landmark_energies(
-                &src,
-                &tgt,
-                &times,
-                &flat[4 * r..4 * (r + 1)],
-                2,
-                Some(&sample),
-                hks,
-                None,
-            )
-            .unwrap();
+            let one = flat_pairs(std::slice::from_ref(c));
+            let alone =
+                landmark_energies(&src, &tgt, &times, &one, 2, Some(&sample), hks, None).unwrap();
             assert_eq!(alone[0], got[r], "candidate {r}, hks {hks}");
-            let want = naive_energy((&es, k, &ls), (&et, k2, &lt), &times, c, &sample_u, hks);
-            assert!(
-                (got[r] - want).abs() <= 1e-9 * want.abs().max(1e-300),
-                "{r}: {} {want}",
-                got[r]
-            );
         }
     }
 }
