@@ -366,6 +366,14 @@ pub fn csr_matmul(
 mod tests {
     use super::*;
 
+    /// Largest absolute elementwise difference.
+    fn max_diff(a: &[f64], b: &[f64]) -> f64 {
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0, f64::max)
+    }
+
     /// 1-D Laplacian plus `shift` on the diagonal, full symmetric CSC.
     fn laplace(n: usize, shift: f64) -> (Vec<i64>, Vec<i64>, Vec<f64>) {
         let (mut p, mut i, mut d) = (vec![0i64], vec![], vec![]);
@@ -410,11 +418,7 @@ mod tests {
         }
         let mut one = b.clone();
         f.solve_in_place(&mut one, ncols, Some(1)).unwrap();
-        let err = one
-            .iter()
-            .zip(&x)
-            .map(|(a, b)| (a - b).abs())
-            .fold(0.0, f64::max);
+        let err = max_diff(&one, &x);
         assert!(err < 1e-8, "max error {err}");
         let mut three = b.clone();
         f.solve_in_place(&mut three, ncols, Some(3)).unwrap();
@@ -502,11 +506,7 @@ mod tests {
             Some(2),
         )
         .unwrap();
-        let err = out
-            .iter()
-            .zip(&want)
-            .map(|(a, b)| (a - b).abs())
-            .fold(0.0, f64::max);
+        let err = max_diff(&out, &want);
         assert!(err < 1e-12, "max difference {err}");
         let e = f
             .filter_step(
