@@ -283,45 +283,10 @@ pub fn landmark_energies(
     }
     let groups: Vec<(&[usize], Vec<usize>)> = groups.into_iter().collect();
     crate::pool::run_in_pool(threads, || {
-        // Larger targets: every tree is built on one shared locality order, from the
-        // columns of each distinct target landmark (and the HKS block) embedded once,
-        // in leaf order, and copied into buffers reused from tree to tree.
-        let order = (groups.len() > 1 && tgt.n > ORDER_MIN_POINTS).then(|| {
-            let o = spectral_order(tgt, kk);
-            let rows: Vec<usize> = o.iter().map(|&i| i as usize).collect();
-            (o, rows)
-        });
-        let columns: Option<BTreeMap<usize, Vec<f64>>> = match &order {
-            Some((_, rows)) => {
-                let mut ids: Vec<usize> = groups
-                    .iter()
-                    .flat_map(|(tl, _)| tl.iter().copied())
-                    .collect();
-                ids.sort_unstable();
-                ids.dedup();
-                let mut jobs: Vec<Option<usize>> = ids.into_iter().map(Some).collect();
-                if hks {
-                    jobs.push(None); // the HKS block, keyed usize::MAX
-                }
-                if jobs.len() * tgt.n * times.len() <= COLUMN_VALUES {
-                    Some(
-                        jobs.par_iter()
-                            .map(|&p| {
-                                let lm: Vec<usize> = p.into_iter().collect();
-                                let c = embed(tgt, kk, times, &lm, p.is_none(), Some(rows))?;
-                                check_finite("tgt_evecs", &c)?;
-                                Ok((p.unwrap_or(usize::MAX), c))
-                            })
-                            .collect::<Result<_>>()?,
-                    )
-                } else {
-                    None
-                }
-            }
-            None => None,
-        };
-        let nt = times.len();
-        let buffers: Mutex<Vec<Vec<f64>>> = Mutex::new(Vec::new());
+        // Larger targets: every tree is built on one shared locality order.
+        let shared = (groups.len() > 1 && tgt.n > ORDER_MIN_POINTS)
+            .then(|| SharedTarget::new(tgt, kk, times, &groups, hks))
+            .transpose()?;
         let tree_energies = |tree: &LinfTree, members: &[usize]| -> Result<Vec<(usize, f64)>> {
             members
                 .par_iter()
@@ -336,32 +301,8 @@ pub fn landmark_energies(
         let per_group: Vec<Result<Vec<(usize, f64)>>> = groups
             .par_iter()
             .map(|(tl, members)| {
-                let tree = match &order {
-                    Some((o, rows)) => {
-                        let Some(columns) = &columns else {
-                            let phi_t = embed(tgt, kk, times, tl, hks, Some(rows))?;
-                            check_finite("tgt_evecs", &phi_t)?;
-                            let tree = LinfTree::from_leaf_rows(phi_t, w, o.clone());
-                            return tree_energies(&tree, members);
-                        };
-                        let mut phi_t = buffers
-                            .lock()
-                            .map(|mut b| b.pop())
-                            .ok()
-                            .flatten()
-                            .unwrap_or_default();
-                        phi_t.resize(tgt.n * w, 0.0);
-                        let mut blocks: Vec<&[f64]> = tl.iter().map(|p| &columns[p][..]).collect();
-                        if hks {
-                            blocks.push(&columns[&usize::MAX]);
-                        }
-                        phi_t.par_chunks_mut(w).enumerate().for_each(|(r, row)| {
-                            for (dst, b) in row.chunks_exact_mut(nt).zip(&blocks) {
-                                dst.copy_from_slice(&b[r * nt..(r + 1) * nt]);
-                            }
-                        });
-                        LinfTree::from_leaf_rows(phi_t, w, o.clone())
-                    }
+                let tree = match &shared {
+                    Some(sh) => sh.tree(tgt, kk, times, tl, hks, w)?,
                     None => {
                         let phi_t = embed(tgt, kk, times, tl, hks, None)?;
                         check_finite("tgt_evecs", &phi_t)?;
@@ -369,10 +310,8 @@ pub fn landmark_energies(
                     }
                 };
                 let out = tree_energies(&tree, members);
-                if columns.is_some() {
-                    if let Ok(mut b) = buffers.lock() {
-                        b.push(tree.into_storage());
-                    }
+                if let Some(sh) = &shared {
+                    sh.recycle(tree);
                 }
                 out
             })
@@ -385,6 +324,105 @@ pub fn landmark_energies(
         }
         Ok(energies)
     })
+}
+
+/// What the target trees of one [`landmark_energies`] call share: the locality order
+/// ([`spectral_order`]) their rows follow and, when they fit in `COLUMN_VALUES`, the
+/// heat-kernel columns of every distinct target landmark (key `Some(p)`) and the HKS
+/// block (key `None`), embedded once in that order; trees are built in buffers
+/// handed back by earlier trees.
+struct SharedTarget {
+    order: Vec<u32>,
+    rows: Vec<usize>,
+    columns: Option<BTreeMap<Option<usize>, Vec<f64>>>,
+    buffers: Mutex<Vec<Vec<f64>>>,
+}
+
+impl SharedTarget {
+    fn new(
+        tgt: &Spectrum<'_>,
+        kk: usize,
+        times: &[f64],
+        groups: &[(&[usize], Vec<usize>)],
+        hks: bool,
+    ) -> Result<Self> {
+        let order = spectral_order(tgt, kk);
+        let rows: Vec<usize> = order.iter().map(|&i| i as usize).collect();
+        let mut keys: Vec<Option<usize>> = groups
+            .iter()
+            .flat_map(|(tl, _)| tl.iter().map(|&p| Some(p)))
+            .collect();
+        if hks {
+            keys.push(None);
+        }
+        keys.sort_unstable();
+        keys.dedup();
+        let columns = if keys.len() * tgt.n * times.len() <= COLUMN_VALUES {
+            Some(
+                keys.par_iter()
+                    .map(|&p| {
+                        let lm: Vec<usize> = p.into_iter().collect();
+                        let c = embed(tgt, kk, times, &lm, p.is_none(), Some(&rows))?;
+                        check_finite("tgt_evecs", &c)?;
+                        Ok((p, c))
+                    })
+                    .collect::<Result<_>>()?,
+            )
+        } else {
+            None
+        };
+        Ok(Self {
+            order,
+            rows,
+            columns,
+            buffers: Mutex::new(Vec::new()),
+        })
+    }
+
+    /// The tree of the target landmarks `tl` (rows in the shared order).
+    fn tree(
+        &self,
+        tgt: &Spectrum<'_>,
+        kk: usize,
+        times: &[f64],
+        tl: &[usize],
+        hks: bool,
+        w: usize,
+    ) -> Result<LinfTree> {
+        let Some(columns) = &self.columns else {
+            let phi_t = embed(tgt, kk, times, tl, hks, Some(&self.rows))?;
+            check_finite("tgt_evecs", &phi_t)?;
+            return Ok(LinfTree::from_leaf_rows(phi_t, w, self.order.clone()));
+        };
+        let mut phi_t = self
+            .buffers
+            .lock()
+            .map(|mut b| b.pop())
+            .ok()
+            .flatten()
+            .unwrap_or_default();
+        phi_t.resize(tgt.n * w, 0.0);
+        let mut blocks: Vec<&[f64]> = tl.iter().map(|&p| &columns[&Some(p)][..]).collect();
+        if hks {
+            blocks.push(&columns[&None]);
+        }
+        let nt = times.len();
+        phi_t.par_chunks_mut(w).enumerate().for_each(|(r, row)| {
+            for (dst, b) in row.chunks_exact_mut(nt).zip(&blocks) {
+                dst.copy_from_slice(&b[r * nt..(r + 1) * nt]);
+            }
+        });
+        Ok(LinfTree::from_leaf_rows(phi_t, w, self.order.clone()))
+    }
+
+    /// Hand a finished tree's storage to the next tree (when trees copy columns).
+    fn recycle(&self, tree: LinfTree) {
+        if self.columns.is_some() {
+            if let Ok(mut b) = self.buffers.lock() {
+                b.push(tree.into_storage());
+            }
+        }
+    }
 }
 
 /// Above this many target vertices, the target trees of [`landmark_energies`] share
