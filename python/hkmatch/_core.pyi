@@ -6,7 +6,7 @@ All array arguments must be C-contiguous numpy arrays of the stated dtype
 ``n >= 1`` threads. Results do not depend on the number of threads.
 """
 
-from typing import final
+from typing import Literal, final
 
 import numpy as np
 from numpy.typing import NDArray
@@ -121,16 +121,23 @@ def pair_geodesic(
 
 @final
 class Cholesky:
-    """Sparse Cholesky factor of a symmetric positive definite matrix (supernodal, AMD).
+    """Sparse Cholesky factor of a symmetric positive definite matrix (supernodal).
 
     Built from the compressed sparse column arrays ``indptr`` (n + 1,), ``indices``
     (nnz,) int64 (strictly increasing within a column) and ``data`` (nnz,) float64;
-    only the lower triangle is read. ``ValueError`` for malformed or non-finite input
-    and for a matrix that is not positive definite.
+    only the lower triangle is read. ``ordering``: "amd" (approximate minimum
+    degree), "nested-dissection" (breadth-first rings) or "auto" (nested dissection
+    from 30,000 unknowns on). ``ValueError`` for malformed or non-finite input, an
+    unknown ordering and a matrix that is not positive definite.
     """
 
     def __new__(
-        cls, indptr: NDArray[np.int64], indices: NDArray[np.int64], data: NDArray[np.float64]
+        cls,
+        indptr: NDArray[np.int64],
+        indices: NDArray[np.int64],
+        data: NDArray[np.float64],
+        *,
+        ordering: Literal["auto", "amd", "nested-dissection"] = "auto",
     ) -> Cholesky: ...
     @property
     def n(self) -> int:

@@ -1,5 +1,6 @@
 //! Sparse Cholesky factor of a symmetric positive definite matrix (faer's supernodal
-//! `LLᵀ` with an approximate minimum degree ordering) and block solves with it.
+//! `LLᵀ`, nested-dissection or approximate minimum degree ordering) and block solves
+//! with it.
 //!
 //! The fast eigensolver (`hkmatch._eigen`) applies `(L − σM)⁻¹` to blocks of 100–200
 //! vectors a few times per level; that is most of its cost. The factorisation is
@@ -9,6 +10,7 @@
 
 use faer::dyn_stack::{MemBuffer, MemStack};
 use faer::linalg::cholesky::llt::factor::LltRegularization;
+use faer::perm::PermRef;
 use faer::sparse::linalg::cholesky::{
     factorize_symbolic_cholesky, LltRef, SymbolicCholesky, SymmetricOrdering,
 };
@@ -18,6 +20,7 @@ use rayon::prelude::*;
 use std::sync::Mutex;
 
 use crate::error::{check_finite, invalid, Result};
+use crate::ordering::nested_dissection;
 use crate::pool::run_in_pool;
 
 /// Right-hand sides per sequential solve (a chunk's cost per column is within a few
@@ -117,6 +120,25 @@ fn check_compressed(
     Ok(())
 }
 
+/// Fill-reducing order of the unknowns of a factorisation.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Ordering {
+    /// Approximate minimum degree (faer's).
+    Amd,
+    /// Nested dissection by breadth-first rings ([`crate::ordering`]).
+    NestedDissection,
+    /// Nested dissection from [`ND_MIN`] unknowns on, minimum degree below.
+    Auto,
+}
+
+/// From this many unknowns on, [`Ordering::Auto`] is nested dissection. Measured on
+/// the generated figure's `L + 1e-3 M` (values stored, factorisation and 158-column
+/// solve seconds, medians of 4; AMD → nested dissection): 12.5k 0.58 → 0.41 M,
+/// 0.021 → 0.032 s, 0.034 → 0.042 s (the order's own cost and small supernodes
+/// lose); 25k 1.37 → 1.30 M, 0.044 → 0.045 s, 0.085 → 0.083 s (even); 100k 6.9 →
+/// 6.1 M, 0.29 → 0.22 s, 0.38 → 0.33 s; 500k 46.2 → 35.8 M, 2.4 → 1.6 s, 2.2 → 1.9 s.
+pub const ND_MIN: usize = 30_000;
+
 /// A sparse Cholesky factor `A = LLᵀ` (fill-reducing permutation included).
 pub struct SparseCholesky {
     symbolic: SymbolicCholesky<usize>,
@@ -145,19 +167,45 @@ impl SparseCholesky {
     /// Errors name the argument at fault; a matrix that is not positive definite is an
     /// error naming the column where the factorisation broke down.
     pub fn factor(n: usize, indptr: &[i64], indices: &[i64], data: &[f64]) -> Result<Self> {
+        Self::factor_ordered(n, indptr, indices, data, Ordering::Auto)
+    }
+
+    /// [`Self::factor`] with the given fill-reducing order of the unknowns.
+    pub fn factor_ordered(
+        n: usize,
+        indptr: &[i64],
+        indices: &[i64],
+        data: &[f64],
+        ordering: Ordering,
+    ) -> Result<Self> {
         check_compressed(indptr, indices, data, n, n, ("column", "row"), true)?;
         check_finite("data", data)?;
         let col_ptr: Vec<usize> = indptr.iter().map(|&p| p as usize).collect();
         let row_idx: Vec<usize> = indices.iter().map(|&i| i as usize).collect();
         let sym = SymbolicSparseColMatRef::new_checked(n, n, &col_ptr, None, &row_idx);
         let mat = SparseColMatRef::<usize, f64>::new(sym, data);
-        let symbolic = factorize_symbolic_cholesky(
-            sym,
-            Side::Lower,
-            SymmetricOrdering::Amd,
-            Default::default(),
-        )
-        .map_err(|e| invalid("matrix", format!("symbolic factorisation failed: {e:?}")))?;
+        let amd = match ordering {
+            Ordering::Amd => true,
+            Ordering::NestedDissection => false,
+            Ordering::Auto => n < ND_MIN,
+        };
+        let (fwd, inv) = if amd {
+            (Vec::new(), Vec::new())
+        } else {
+            let fwd = nested_dissection(n, indptr, indices);
+            let mut inv = vec![0usize; n];
+            for (i, &v) in fwd.iter().enumerate() {
+                inv[v] = i;
+            }
+            (fwd, inv)
+        };
+        let ordering = if amd {
+            SymmetricOrdering::Amd
+        } else {
+            SymmetricOrdering::Custom(PermRef::new_checked(&fwd, &inv, n))
+        };
+        let symbolic = factorize_symbolic_cholesky(sym, Side::Lower, ordering, Default::default())
+            .map_err(|e| invalid("matrix", format!("symbolic factorisation failed: {e:?}")))?;
         let mut values = Vec::new();
         values
             .try_reserve_exact(symbolic.len_val())

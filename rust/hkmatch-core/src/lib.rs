@@ -12,9 +12,10 @@ pub mod geodesic;
 pub mod hkm;
 pub mod l2;
 pub mod linf;
+pub mod ordering;
 pub mod pool;
 
-pub use cholesky::{csr_matmul, SparseCholesky};
+pub use cholesky::{csr_matmul, Ordering, SparseCholesky};
 pub use error::{CoreError, Result};
 pub use fmap::orientation_operators;
 pub use geodesic::{pair_geodesic, EdgeGraph};

@@ -560,8 +560,8 @@ fn block<'py>(
     Ok(a)
 }
 
-/// Sparse Cholesky factor of a symmetric positive definite matrix (supernodal, AMD
-/// ordering), for block solves.
+/// Sparse Cholesky factor of a symmetric positive definite matrix (supernodal), for
+/// block solves.
 ///
 /// Parameters
 /// ----------
@@ -570,6 +570,10 @@ fn block<'py>(
 /// data : (nnz,) float64
 ///     The matrix in compressed sparse column form (scipy's ``csc_matrix`` after
 ///     ``sum_duplicates()`` and ``sort_indices()``). Only the lower triangle is read.
+/// ordering : {"auto", "amd", "nested-dissection"}, optional
+///     Fill-reducing order: approximate minimum degree, nested dissection by
+///     breadth-first rings (faster to factor and solve on large meshes), or
+///     "auto": nested dissection from 30,000 unknowns on.
 ///
 /// Raises
 /// ------
@@ -583,17 +587,29 @@ struct Cholesky {
 #[pymethods]
 impl Cholesky {
     #[new]
+    #[pyo3(signature = (indptr, indices, data, *, ordering="auto"))]
     fn new(
         py: Python<'_>,
         indptr: &Bound<'_, PyAny>,
         indices: &Bound<'_, PyAny>,
         data: &Bound<'_, PyAny>,
+        ordering: &str,
     ) -> PyResult<Self> {
+        let ordering = match ordering {
+            "auto" => core::Ordering::Auto,
+            "amd" => core::Ordering::Amd,
+            "nested-dissection" => core::Ordering::NestedDissection,
+            other => {
+                return Err(PyValueError::new_err(format!(
+                    "`ordering` must be \"auto\", \"amd\" or \"nested-dissection\", got {other:?}"
+                )))
+            }
+        };
         let (p, i, d) = compressed(indptr, indices, data)?;
         let (ps, is, ds) = (slice(&p), slice(&i), slice(&d));
         let n = ps.len() - 1;
         let inner = py
-            .detach(|| core::SparseCholesky::factor(n, ps, is, ds))
+            .detach(|| core::SparseCholesky::factor_ordered(n, ps, is, ds, ordering))
             .py()?;
         Ok(Cholesky { inner })
     }
