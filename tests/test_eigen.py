@@ -186,17 +186,20 @@ def _spd(n: int = 400, seed: int = 0):
     return sp.csc_matrix(L + 0.05 * M), M.diagonal().copy()
 
 
-def _factor(A):
+def _factor(A, ordering="auto"):
     from hkmatch import _core
 
-    return _core.Cholesky(A.indptr.astype(np.int64), A.indices.astype(np.int64), A.data)
+    return _core.Cholesky(
+        A.indptr.astype(np.int64), A.indices.astype(np.int64), A.data, ordering=ordering
+    )
 
 
-def test_cholesky_block_solve_matches_scipy_for_any_thread_count():
+@pytest.mark.parametrize("ordering", ["amd", "nested-dissection"])
+def test_cholesky_block_solve_matches_scipy_for_any_thread_count(ordering):
     import scipy.sparse.linalg as spla
 
     A, _ = _spd()
-    f = _factor(A)
+    f = _factor(A, ordering)
     B = np.asfortranarray(np.random.default_rng(0).standard_normal((A.shape[0], 97)))
     want = spla.spsolve(A, B)
     got = {}
@@ -207,6 +210,33 @@ def test_cholesky_block_solve_matches_scipy_for_any_thread_count():
         np.testing.assert_allclose(X, want, rtol=0, atol=1e-10 * np.abs(want).max())
     assert got[1].tobytes() == got[3].tobytes()
     assert f.n == A.shape[0] and f.factor_len >= A.nnz // 2
+
+
+def test_nested_dissection_reduces_fill_like_minimum_degree():
+    import scipy.sparse as sp
+
+    # on a 100 x 100 grid the natural (banded) order stores about 100 values per
+    # unknown; both fill-reducing orders store a small fraction of that
+    V, F = _grid(100, 100, jitter=0.2)
+    L, M = hkmatch.Shape(V, F).laplacian()
+    A = sp.csc_matrix(L + 0.05 * M)
+    fill = {o: _factor(A, o).factor_len for o in ("amd", "nested-dissection")}
+    assert fill["nested-dissection"] < 1.15 * fill["amd"], fill
+    assert fill["amd"] < 30 * A.shape[0], fill
+    # below 30,000 unknowns "auto" is minimum degree
+    assert _factor(A).factor_len == fill["amd"]
+
+
+def test_symmetric_gram_is_the_full_product():
+    rng = np.random.default_rng(3)
+    Y = np.asfortranarray(rng.standard_normal((500, 45)))
+    S = rng.standard_normal((500, 500))
+    Z = np.asfortranarray((S + S.T) @ Y)
+    want = Y.T @ Z
+    for threads in (1, 2):
+        got = _eigen._sym_gram(Y, Z, threads)
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-10 * np.abs(want).max())
+        np.testing.assert_array_equal(got, got.T)
 
 
 def test_fused_filter_step_and_sparse_product_match_numpy():
@@ -250,6 +280,8 @@ def test_cholesky_rejects_bad_input_with_messages():
     bad.data[3] = np.nan
     with pytest.raises(ValueError, match="finite"):
         _factor(bad)
+    with pytest.raises(ValueError, match="`ordering` must be"):
+        _factor(A, "metis")
     f = _factor(A)
     with pytest.raises(ValueError, match=rf"shape \(r, {A.shape[0]}\)"):
         f.solve_in_place(np.zeros((A.shape[0], 3)))  # not transposed

@@ -259,15 +259,22 @@ def _workers(threads: int | None) -> int:
 
 
 def _in_chunks(
-    threads: int | None, n: int, task: Callable[[slice], None], size: int = _GEMM_CHUNK
+    threads: int | None,
+    n: int,
+    task: Callable[[slice], None],
+    size: int = _GEMM_CHUNK,
+    last_first: bool = False,
 ) -> None:
     """Run ``task`` on the fixed chunks ``[j, j + size)`` of ``range(n)``, in parallel.
 
     At most ``threads`` threads; numpy releases the GIL in its BLAS calls and copies
     (one BLAS thread each here), so the chunks run in parallel; the same chunks
-    whatever the thread count.
+    whatever the thread count. ``last_first`` starts with the last chunk (for tasks
+    whose cost grows along the range).
     """
     chunks = [slice(j, min(j + size, n)) for j in range(0, n, size)]
+    if last_first:
+        chunks.reverse()
     workers = min(_workers(threads), len(chunks))
     if workers <= 1:
         for c in chunks:
@@ -288,6 +295,29 @@ def _gram(A: np.ndarray, B: np.ndarray, threads: int | None) -> np.ndarray:
         out[:, c] = A.T @ B[:, c]
 
     _in_chunks(threads, B.shape[1], task)
+    return out
+
+
+#: columns per task of the symmetric products (smaller: their costs grow along the range)
+_SYM_CHUNK = 16
+
+
+def _sym_gram(A: np.ndarray, B: np.ndarray, threads: int | None) -> np.ndarray:
+    """``Aᵀ B`` for (n, m) blocks whose product is symmetric (``B = S A``, S symmetric).
+
+    Only the upper triangle is multiplied (column chunks of B against the columns of
+    A up to the chunk's end, half the work of :func:`_gram`); the lower triangle is
+    its mirror, so the result is exactly symmetric.
+    """
+    m = B.shape[1]
+    out = np.empty((m, m))
+
+    def task(c: slice) -> None:
+        out[: c.stop, c] = A[:, : c.stop].T @ B[:, c]
+
+    _in_chunks(threads, m, task, _SYM_CHUNK, last_first=True)
+    lower = np.tril_indices(m, -1)
+    out[lower] = out.T[lower]
     return out
 
 
@@ -333,14 +363,13 @@ def _rayleigh_ritz(
     (Y must not live there).
     """
     m = Y.shape[1]
-    G = _gram(Y, _spmm(M, Y, blocks.view(_T0, m), blocks.threads), blocks.threads)
-    G = (G + G.T) / 2
+    G = _sym_gram(Y, _spmm(M, Y, blocks.view(_T0, m), blocks.threads), blocks.threads)
     d = 1.0 / np.sqrt(np.maximum(np.diag(G), np.finfo(float).tiny))
     w, U = np.linalg.eigh(d[:, None] * G * d[None, :])
     keep = w > 1e-12 * w[-1]
     W = (d[:, None] * U[:, keep]) / np.sqrt(w[keep])  # Y W is M-orthonormal
-    K = _gram(Y, _spmm(L, Y, blocks.view(_T0, m), blocks.threads), blocks.threads)
-    K = W.T @ ((K + K.T) / 2) @ W
+    K = _sym_gram(Y, _spmm(L, Y, blocks.view(_T0, m), blocks.threads), blocks.threads)
+    K = W.T @ K @ W
     theta, Z = np.linalg.eigh((K + K.T) / 2)
     X = blocks.view(_X, Z.shape[1])
     _combine(Y, W @ Z, X, blocks.threads)
