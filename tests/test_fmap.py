@@ -212,7 +212,7 @@ def test_descriptor_fit_recovers_a_permuted_copy(figure_source, figure_permuted)
 
 
 def test_fit_sets_is_fit_of_every_set(figure_source, figure_permuted):
-    """Sets sharing landmarks share their columns' operators, and give fit()'s maps exactly."""
+    """Sets sharing landmarks share their columns' work, and give fit()'s maps to rounding."""
     tgt, truth = figure_permuted
     pb = _Problem(figure_source, tgt, K_FIGURE, 16, None)
     t = fmap.descriptor_times(pb.times)
@@ -228,7 +228,7 @@ def test_fit_sets_is_fit_of_every_set(figure_source, figure_permuted):
         assert len(got) == len(sets)
         for lm, C in zip(sets, got):
             want = fmap.fit(figure_source, tgt, pb.ss, pb.ts, lm, t, orientation=sign)
-            np.testing.assert_array_equal(C, want)
+            np.testing.assert_allclose(C, want, rtol=0, atol=1e-9 * np.abs(want).max())
     assert fmap.fit_sets(figure_source, tgt, pb.ss, pb.ts, [], t) == []
 
 

@@ -224,51 +224,45 @@ def fit_sets(
 ) -> list[np.ndarray]:
     """:func:`fit` of every landmark set of ``sets``, the same maps at a fraction of the cost.
 
-    Landmark sets of one pool share most of their landmarks, and the orientation
-    operator of a descriptor column depends only on that column: the heat kernel of
-    one source landmark at one time (scaled by its own M-norm) on the source, and on
-    the target the heat kernel of one target landmark scaled by its source
-    partner's.  Each distinct column's operator is computed once, in one call per
-    shape, and shared by every set that has it.
+    Landmark sets of one pool share most of their landmarks.  Every quantity of the
+    fit is linear in a descriptor column, the heat kernel of one landmark at one
+    time, up to the column's scale (its source column's M-norm): so each distinct
+    landmark's heat kernels, their M-norms, spectral coefficients and orientation
+    operators are computed once per shape (the operators in one call per shape)
+    and every set's fit only assembles its columns and solves.  The result equals
+    :func:`fit`'s to rounding.
     """
+    if not sets:
+        return []
     kk = int(min(k, ss.k, ts.k))
     ms = source.laplacian()[1].diagonal()
-    descr = []
-    s_cols: dict[tuple[int, ...], np.ndarray] = {}
-    t_cols: dict[tuple[int, ...], np.ndarray] = {}
-    for lm in sets:
-        lm = np.asarray(lm, dtype=np.int64).reshape(-1, 2)
-        Ds = landmark_descriptors(source, ss, lm[:, 0], times)
-        Dt = landmark_descriptors(target, ts, lm[:, 1], times)
-        Xs, Xt = _scaled(ms, Ds, Dt)
-        L = len(lm)
-        # column j·L + l: time j of landmark pair l (landmark_descriptors)
-        keys_s = [(int(lm[c % L, 0]), c // L) for c in range(Xs.shape[1])]
-        keys_t = [(int(lm[c % L, 0]), int(lm[c % L, 1]), c // L) for c in range(Xt.shape[1])]
-        for c, ks in enumerate(keys_s):
-            s_cols.setdefault(ks, Xs[:, c])
-        for c, kt in enumerate(keys_t):
-            t_cols.setdefault(kt, Xt[:, c])
-        descr.append((Ds, Dt, keys_s, keys_t))
-    ops: tuple[dict[tuple[int, ...], np.ndarray], dict[tuple[int, ...], np.ndarray]] = ({}, {})
+    mt = target.laplacian()[1].diagonal()
+    lms = [np.asarray(lm, dtype=np.int64).reshape(-1, 2) for lm in sets]
+    ps = np.unique(np.concatenate([lm[:, 0] for lm in lms]))
+    qs = np.unique(np.concatenate([lm[:, 1] for lm in lms]))
+    nt = len(np.asarray(times).ravel())
+    # column j·len(ps) + l: time j of landmark ps[l] (landmark_descriptors)
+    Ds = landmark_descriptors(source, ss, ps, times)
+    Dt = landmark_descriptors(target, ts, qs, times)
+    norm = np.sqrt(np.einsum("i,ij,ij->j", ms, Ds, Ds))
+    norm[norm == 0] = 1.0
+    As = ss.evecs[:, :kk].T @ (ms[:, None] * Ds)  # unscaled coefficients
+    At = ts.evecs[:, :kk].T @ (mt[:, None] * Dt)
+    Os = Ot = None
     if orientation:
-        for shape, spec, cols, out in ((source, ss, s_cols, ops[0]), (target, ts, t_cols, ops[1])):
-            keys = list(cols)
-            if keys:
-                stacked = np.stack([cols[c] for c in keys], axis=1)
-                out.update(zip(keys, orientation_operators(shape, spec, stacked, kk)))
+        Os = orientation_operators(source, ss, Ds, kk)
+        Ot = orientation_operators(target, ts, Dt, kk)
     fits = []
-    for Ds, Dt, keys_s, keys_t in descr:
-        given = None
-        if orientation:
-            given = (
-                np.stack([ops[0][c] for c in keys_s]),
-                np.stack([ops[1][c] for c in keys_t]),
-            )
+    for lm in lms:
+        # the set's columns in fit()'s order: time j of landmark pair l at j·L + l
+        cs = (np.searchsorted(ps, lm[:, 0])[None, :] + len(ps) * np.arange(nt)[:, None]).ravel()
+        ct = (np.searchsorted(qs, lm[:, 1])[None, :] + len(qs) * np.arange(nt)[:, None]).ravel()
+        scale = 1.0 / norm[cs]
+        ops = None
+        if Os is not None and Ot is not None:
+            ops = (Os[cs] * scale[:, None, None], Ot[ct] * scale[:, None, None])
         fits.append(
-            fit_descriptors(
-                source, target, ss, ts, Ds, Dt, k=k, orientation=orientation, operators=given
-            )
+            _solve(As[:, cs] * scale, At[:, ct] * scale, ss.evals, ts.evals, kk, orientation, ops)
         )
     return fits
 
@@ -307,20 +301,38 @@ def fit_descriptors(
     Ds, Dt = _scaled(ms, Ds, Dt)
     As = ss.evecs[:, :k].T @ (ms[:, None] * Ds)  # (k, d)
     At = ts.evecs[:, :k].T @ (mt[:, None] * Dt)
+    if orientation and operators is None:
+        operators = (
+            orientation_operators(source, ss, Ds, k),
+            orientation_operators(target, ts, Dt, k),
+        )
+    return _solve(As, At, ss.evals, ts.evals, k, orientation, operators)
+
+
+def _solve(
+    As: np.ndarray,
+    At: np.ndarray,
+    evals_s: np.ndarray,
+    evals_t: np.ndarray,
+    k: int,
+    orientation: int,
+    operators: tuple[np.ndarray, np.ndarray] | None,
+) -> np.ndarray:
+    """The least-squares ``C`` (k × k) of the module docs, from its ingredients.
+
+    ``As``, ``At`` (k, d): the scaled descriptors' spectral coefficients; the two
+    shapes' eigenvalues; with an orientation term, the operators (d, k, k) each.
+    """
     eye = np.eye(k)
     # column-major vec: vec(C X) = (Xᵀ ⊗ I) vec(C), vec(Y C) = (I ⊗ Y) vec(C)
     H = np.kron(At @ At.T, eye)
     g = (As @ At.T).reshape(-1, order="F")
-    ls, lt = ss.evals[:k], ts.evals[:k]
+    ls, lt = evals_s[:k], evals_t[:k]
     top = max(float(ls.max()), float(lt.max()), 1e-300)
     lap = ((lt[None, :] - ls[:, None]) / top) ** 2  # (C Λt − Λs C)_ab = C_ab (lt_b − ls_a)
     H += W_LAPLACIAN * As.shape[1] * np.diag(lap.reshape(-1, order="F"))
-    if orientation:
-        if operators is None:
-            Os = orientation_operators(source, ss, Ds, k)
-            Ot = orientation_operators(target, ts, Dt, k)
-        else:
-            Os, Ot = operators
+    if orientation and operators is not None:
+        Os, Ot = operators
         scale = float(np.mean([np.linalg.norm(o) for o in Os])) or 1.0
         # ‖C Ot − s Os C‖²: (Ot Otᵀ ⊗ I) + (I ⊗ OsᵀOs) − s (Ot ⊗ Os + (Ot ⊗ Os)ᵀ)
         TT = np.einsum("dab,dcb->ac", Ot, Ot)
