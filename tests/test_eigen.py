@@ -117,6 +117,24 @@ def test_fast_path_converges_on_its_own(kind):
     assert res.evals.shape == (K,) and res.evecs.shape == (len(act), K)
 
 
+def test_fast_path_returns_vectors_in_the_callers_numbering():
+    """The solver works in its own (bandwidth-reducing) order; the caller's numbering,
+    here a random one, only moves the rows of the result."""
+    V, F = _grid(60, 40, jitter=0.1)
+    L, M = hkmatch.Shape(V, F).laplacian()
+    m = M.diagonal()
+    perm = np.random.default_rng(5).permutation(L.shape[0])
+    a = _eigen.fast_eigensolve(L, m, K)
+    b = _eigen.fast_eigensolve(L[perm][:, perm], m[perm], K)
+    np.testing.assert_allclose(b.evals[1:], a.evals[1:], rtol=TOL)
+    pts = np.array([3, 700, 1500])
+    dev = _eigen.heat_kernel_deviation((a.evals, a.evecs[perm]), (b.evals, b.evecs), pts)
+    assert dev <= TOL, dev
+    # an eigenvector of the permuted problem, in its numbering
+    r = L[perm][:, perm] @ b.evecs[:, 5] - b.evals[5] * m[perm] * b.evecs[:, 5]
+    assert np.linalg.norm(r) <= 1e-2 * b.evals[5] * np.linalg.norm(m[perm] * b.evecs[:, 5])
+
+
 def test_repeated_eigenvalues_of_the_sphere_are_resolved():
     shape = hkmatch.Shape(*_sphere())
     exact, fast, _ = _check(shape)
