@@ -1,9 +1,10 @@
 //! Nested-dissection fill-reducing order of a sparse symmetric matrix's graph.
 //!
 //! A mesh Laplacian's graph is a surface: it has separators of about `√n` vertices.
-//! The order splits the graph in two at the middle level of a breadth-first search
-//! from a pseudo-peripheral vertex (a "ring" around the surface), orders both halves
-//! the same way, and puts the separator last; pieces of at most [`LEAF`] vertices are
+//! The order splits the graph in two at one level of a breadth-first search from a
+//! pseudo-peripheral vertex (a "ring" around the surface: the thinnest of those that
+//! leave 30–70 % of the piece on either side), orders both halves the same way, and
+//! puts the separator last; pieces of at most [`LEAF`] vertices are
 //! ordered by approximate minimum degree. Against approximate minimum degree alone,
 //! on the generated 500k-vertex figure's `L + 1e-3 M`, the factor holds 22 % fewer
 //! values (35.8 M against 46.2 M) in larger dense blocks: the factorisation takes a
@@ -16,6 +17,9 @@
 
 /// Pieces of the dissection with at most this many vertices are not split further.
 pub const LEAF: usize = 256;
+
+/// Level of a vertex that the current search has not reached.
+const UNSEEN: u32 = u32::MAX;
 
 use faer::dyn_stack::{MemBuffer, MemStack};
 use faer::sparse::linalg::amd;
@@ -84,7 +88,6 @@ impl Dissection<'_> {
     /// Breadth-first order of the vertices of piece `id` reachable from `root`,
     /// writing their levels; `order` is cleared first.
     fn bfs(&mut self, id: u32, root: u32, order: &mut Vec<u32>) {
-        const UNSEEN: u32 = u32::MAX;
         order.clear();
         order.push(root);
         self.level[root as usize] = 0;
@@ -105,7 +108,7 @@ impl Dissection<'_> {
 
     fn reset_levels(&mut self, nodes: &[u32]) {
         for &v in nodes {
-            self.level[v as usize] = u32::MAX;
+            self.level[v as usize] = UNSEEN;
         }
     }
 
@@ -163,7 +166,7 @@ pub fn nested_dissection(n: usize, indptr: &[i64], indices: &[i64]) -> Vec<usize
         start: &start,
         adj: &adj,
         piece: vec![0; n],
-        level: vec![u32::MAX; n],
+        level: vec![UNSEEN; n],
         next_id: 0,
     };
     enum Task {
@@ -194,7 +197,7 @@ pub fn nested_dissection(n: usize, indptr: &[i64], indices: &[i64]) -> Vec<usize
             let rest: Vec<u32> = nodes
                 .iter()
                 .copied()
-                .filter(|&v| d.level[v as usize] == u32::MAX)
+                .filter(|&v| d.level[v as usize] == UNSEEN)
                 .collect();
             stack.push(Task::Split(rest));
             stack.push(Task::Split(reached));
