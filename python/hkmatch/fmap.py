@@ -277,7 +277,6 @@ def fit_descriptors(
     *,
     k: int = FIT_K,
     orientation: int = 1,
-    operators: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> np.ndarray:
     """Functional map ``C`` (``k × k``) carrying the descriptors ``Dt`` to ``Ds``.
 
@@ -286,9 +285,7 @@ def fit_descriptors(
     column ``j`` of one corresponding to column ``j`` of the other (the heat
     kernels of landmark pairs in :func:`fit`; wave kernel signatures for the
     landmark-free candidate of the flip and part-swap choice).  Each column pair is
-    scaled by the source column's M-norm.  ``operators``: the orientation operators
-    ``(Os, Ot)`` of the scaled columns when the caller has them
-    (:func:`fit_sets`); computed here otherwise.
+    scaled by the source column's M-norm.
 
     Returns
     -------
@@ -301,7 +298,8 @@ def fit_descriptors(
     Ds, Dt = _scaled(ms, Ds, Dt)
     As = ss.evecs[:, :k].T @ (ms[:, None] * Ds)  # (k, d)
     At = ts.evecs[:, :k].T @ (mt[:, None] * Dt)
-    if orientation and operators is None:
+    operators = None
+    if orientation:
         operators = (
             orientation_operators(source, ss, Ds, k),
             orientation_operators(target, ts, Dt, k),
