@@ -505,45 +505,24 @@ def fast_eigensolve(
     """
     from scipy.sparse import csgraph
 
-    L = sp.csr_matrix(L, dtype=np.float64)
-    mass = np.asarray(mass, dtype=np.float64)
-    order = csgraph.reverse_cuthill_mckee(L, symmetric_mode=True).astype(np.int64)
-    res = _solve_ordered(
-        L[order][:, order],
-        mass[order],
-        k,
-        seed=seed,
-        oversample=oversample,
-        tol=tol,
-        max_steps=max_steps,
-        coarse_min=coarse_min,
-        threads=threads,
-    )
-    evecs = np.empty_like(res.evecs)
-    evecs[order] = res.evecs
-    global last_result
-    last_result = FastSpectrum(res.evals, evecs, res.error_estimate, res.steps, res.levels)
-    return last_result
-
-
-def _solve_ordered(
-    L: sp.spmatrix,
-    mass: np.ndarray,
-    k: int,
-    *,
-    seed: int = 0,
-    oversample: float = 0.5,
-    tol: float | None = None,
-    max_steps: int | None = None,
-    coarse_min: int | None = None,
-    threads: int | None = None,
-) -> FastSpectrum:
-    """:func:`fast_eigensolve` of a matrix already in its working order."""
     t_start = time.perf_counter()
     tol = _TOL if tol is None else tol
     max_steps = _MAX_STEPS if max_steps is None else max_steps
     coarse_min = _COARSE_MIN if coarse_min is None else coarse_min
     L = sp.csr_matrix(L, dtype=np.float64)
+    order = csgraph.reverse_cuthill_mckee(L, symmetric_mode=True).astype(np.int64)
+    L = sp.csr_matrix(L[order][:, order])
+    mass = np.asarray(mass, dtype=np.float64)[order]
+
+    def result(evals: np.ndarray, X: np.ndarray, est: float, steps: int) -> FastSpectrum:
+        """The pairs, the eigenvectors back in the caller's numbering."""
+        global last_result
+        evecs = np.empty(X[:, :k].shape)
+        evecs[order] = X[:, :k]
+        levs = tuple(lv[0].shape[0] for lv in levels)
+        last_result = FastSpectrum(evals[:k].copy(), evecs, est, steps, levs)
+        return last_result
+
     n = L.shape[0]
     p = min(n - 1, k + max(10, int(oversample * k)))
     # the hierarchy, finest first
@@ -566,7 +545,7 @@ def _solve_ordered(
     except (np.linalg.LinAlgError, ValueError) as exc:
         raise NotConverged(f"coarse level: {exc}") from None
     if not prolong:  # small enough for the dense solve: exact
-        return FastSpectrum(theta[:k].copy(), np.ascontiguousarray(X[:, :k]), 0.0, 0, (n,))
+        return result(theta, X, 0.0, 0)
     # shift: far enough below 0 that the zero eigenvalues do not swamp the filter
     scale = float(theta[min(pc - 1, k - 1)])
     sigma = -max(scale, 1e-12) / 100.0
@@ -636,13 +615,7 @@ def _solve_ordered(
                 break
             continue
         if finest:
-            return FastSpectrum(
-                theta[:k].copy(),
-                np.ascontiguousarray(X[:, :k]),
-                est,
-                steps,
-                tuple(lv[0].shape[0] for lv in levels),
-            )
+            return result(theta, X, est, steps)
     raise NotConverged(
         f"after {steps} Rayleigh-Ritz steps the estimated eigenvalue error is {est:.2g} "
         f"(tolerance {tol:g})"
