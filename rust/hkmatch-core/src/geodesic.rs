@@ -30,32 +30,16 @@ impl EdgeGraph {
             return Err(invalid("V", "has more than 2^32 - 1 vertices"));
         }
         let f = check_ids("F", f, n, "`V`")?;
-        let mut deg = vec![0usize; n + 1];
         let edges = |t: &[usize]| [(t[0], t[1]), (t[1], t[2]), (t[2], t[0])];
-        for t in f.chunks_exact(3) {
-            for (a, b) in edges(t) {
-                if a != b {
-                    deg[a] += 1;
-                    deg[b] += 1;
+        let (offsets, mut adj) = crate::graph::undirected(n, |edge| {
+            for t in f.chunks_exact(3) {
+                for (a, b) in edges(t) {
+                    if a != b {
+                        edge(a, b);
+                    }
                 }
             }
-        }
-        let mut offsets = vec![0usize; n + 1];
-        for i in 0..n {
-            offsets[i + 1] = offsets[i] + deg[i];
-        }
-        let mut fill = offsets.clone();
-        let mut adj = vec![0u32; offsets[n]];
-        for t in f.chunks_exact(3) {
-            for (a, b) in edges(t) {
-                if a != b {
-                    adj[fill[a]] = b as u32;
-                    fill[a] += 1;
-                    adj[fill[b]] = a as u32;
-                    fill[b] += 1;
-                }
-            }
-        }
+        });
         // Sort and deduplicate each neighbour list (shared edges appear twice).
         let mut new_off = vec![0usize; n + 1];
         let mut targets = Vec::with_capacity(adj.len() / 2 + 1);

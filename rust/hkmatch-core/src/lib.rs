@@ -9,6 +9,7 @@ pub mod cholesky;
 pub mod error;
 pub mod fmap;
 pub mod geodesic;
+mod graph;
 pub mod hkm;
 pub mod l2;
 pub mod linf;

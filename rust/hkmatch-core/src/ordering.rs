@@ -29,34 +29,15 @@ use faer::sparse::SymbolicSparseColMatRef;
 /// compressed sparse column pattern (`indptr` n + 1, `indices` row ids; validated by
 /// the caller). Returns (`start` n + 1, `adj`).
 fn adjacency(n: usize, indptr: &[i64], indices: &[i64]) -> (Vec<usize>, Vec<u32>) {
-    let mut deg = vec![0usize; n + 1];
-    for j in 0..n {
-        for &i in &indices[indptr[j] as usize..indptr[j + 1] as usize] {
-            let i = i as usize;
-            if i > j {
-                deg[i] += 1;
-                deg[j] += 1;
+    crate::graph::undirected(n, |edge| {
+        for j in 0..n {
+            for &i in &indices[indptr[j] as usize..indptr[j + 1] as usize] {
+                if i as usize > j {
+                    edge(i as usize, j);
+                }
             }
         }
-    }
-    let mut start = vec![0usize; n + 1];
-    for v in 0..n {
-        start[v + 1] = start[v] + deg[v];
-    }
-    let mut fill = start.clone();
-    let mut adj = vec![0u32; start[n]];
-    for j in 0..n {
-        for &i in &indices[indptr[j] as usize..indptr[j + 1] as usize] {
-            let i = i as usize;
-            if i > j {
-                adj[fill[i]] = j as u32;
-                fill[i] += 1;
-                adj[fill[j]] = i as u32;
-                fill[j] += 1;
-            }
-        }
-    }
-    (start, adj)
+    })
 }
 
 /// Work space of the dissection: the graph, per-vertex marks and BFS levels.
