@@ -287,17 +287,6 @@ def _in_chunks(
             pass
 
 
-def _gram(A: np.ndarray, B: np.ndarray, threads: int | None) -> np.ndarray:
-    """``Aᵀ B`` for tall blocks (n, a) and (n, b), column chunks of B in parallel."""
-    out = np.empty((A.shape[1], B.shape[1]))
-
-    def task(c: slice) -> None:
-        out[:, c] = A.T @ B[:, c]
-
-    _in_chunks(threads, B.shape[1], task)
-    return out
-
-
 #: columns per task of the symmetric products (smaller: their costs grow along the range)
 _SYM_CHUNK = 16
 
@@ -306,8 +295,8 @@ def _sym_gram(A: np.ndarray, B: np.ndarray, threads: int | None) -> np.ndarray:
     """``Aᵀ B`` for (n, m) blocks whose product is symmetric (``B = S A``, S symmetric).
 
     Only the upper triangle is multiplied (column chunks of B against the columns of
-    A up to the chunk's end, half the work of :func:`_gram`); the lower triangle is
-    its mirror, so the result is exactly symmetric.
+    A up to the chunk's end, half the work of the full product); the lower triangle
+    is its mirror, so the result is exactly symmetric.
     """
     m = B.shape[1]
     out = np.empty((m, m))

@@ -204,11 +204,11 @@ def fit(
     return fit_descriptors(source, target, ss, ts, Ds, Dt, k=k, orientation=orientation)
 
 
-def _scaled(ms: np.ndarray, Ds: np.ndarray, Dt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Both descriptor sets, each column pair divided by the source column's M-norm."""
-    norm = np.sqrt(np.einsum("i,ij,ij->j", ms, Ds, Ds))
+def _m_norms(ms: np.ndarray, D: np.ndarray) -> np.ndarray:
+    """M-norm of every column of ``D`` (lumped masses ``ms``); 1 for a zero column."""
+    norm = np.sqrt(np.einsum("i,ij,ij->j", ms, D, D))
     norm[norm == 0] = 1.0
-    return Ds / norm, Dt / norm
+    return norm
 
 
 def fit_sets(
@@ -244,8 +244,7 @@ def fit_sets(
     # column j·len(ps) + l: time j of landmark ps[l] (landmark_descriptors)
     Ds = landmark_descriptors(source, ss, ps, times)
     Dt = landmark_descriptors(target, ts, qs, times)
-    norm = np.sqrt(np.einsum("i,ij,ij->j", ms, Ds, Ds))
-    norm[norm == 0] = 1.0
+    norm = _m_norms(ms, Ds)
     As = ss.evecs[:, :kk].T @ (ms[:, None] * Ds)  # unscaled coefficients
     At = ts.evecs[:, :kk].T @ (mt[:, None] * Dt)
     Os = Ot = None
@@ -295,7 +294,8 @@ def fit_descriptors(
     k = int(min(k, ss.k, ts.k))
     ms = source.laplacian()[1].diagonal()
     mt = target.laplacian()[1].diagonal()
-    Ds, Dt = _scaled(ms, Ds, Dt)
+    norm = _m_norms(ms, Ds)  # each column pair scaled by its source column's M-norm
+    Ds, Dt = Ds / norm, Dt / norm
     As = ss.evecs[:, :k].T @ (ms[:, None] * Ds)  # (k, d)
     At = ts.evecs[:, :k].T @ (mt[:, None] * Dt)
     operators = None

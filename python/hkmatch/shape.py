@@ -631,8 +631,6 @@ class Shape:
         path = Path(directory) / name if directory else None
         cached = _read_cache(path, self) if path is not None else None
         if cached is None:
-            from threadpoolctl import threadpool_limits  # type: ignore[import-untyped,unused-ignore]
-
             from . import _threads
 
             # one BLAS thread whatever the budget: the eigensolves are dominated by
@@ -640,7 +638,7 @@ class Shape:
             # slower with a second busy process on 2 cores) and its reductions would
             # make the spectrum depend on the thread count
             budget = _threads.check(threads) or _threads.current()
-            with threadpool_limits(limits=1, user_api="blas"):
+            with _threads.serial_blas():
                 spec = self._compute_spectrum(k, solver, threads=budget)
             if path is not None:
                 _write_cache(path, spec)
