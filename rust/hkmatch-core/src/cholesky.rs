@@ -184,25 +184,23 @@ impl SparseCholesky {
         let row_idx: Vec<usize> = indices.iter().map(|&i| i as usize).collect();
         let sym = SymbolicSparseColMatRef::new_checked(n, n, &col_ptr, None, &row_idx);
         let mat = SparseColMatRef::<usize, f64>::new(sym, data);
-        let amd = match ordering {
-            Ordering::Amd => true,
-            Ordering::NestedDissection => false,
-            Ordering::Auto => n < ND_MIN,
+        let dissect = match ordering {
+            Ordering::Amd => false,
+            Ordering::NestedDissection => true,
+            Ordering::Auto => n >= ND_MIN,
         };
-        let (fwd, inv) = if amd {
-            (Vec::new(), Vec::new())
-        } else {
+        // the nested-dissection permutation and its inverse
+        let perm = dissect.then(|| {
             let fwd = nested_dissection(n, indptr, indices);
             let mut inv = vec![0usize; n];
             for (i, &v) in fwd.iter().enumerate() {
                 inv[v] = i;
             }
             (fwd, inv)
-        };
-        let ordering = if amd {
-            SymmetricOrdering::Amd
-        } else {
-            SymmetricOrdering::Custom(PermRef::new_checked(&fwd, &inv, n))
+        });
+        let ordering = match &perm {
+            Some((fwd, inv)) => SymmetricOrdering::Custom(PermRef::new_checked(fwd, inv, n)),
+            None => SymmetricOrdering::Amd,
         };
         let symbolic = factorize_symbolic_cholesky(sym, Side::Lower, ordering, Default::default())
             .map_err(|e| invalid("matrix", format!("symbolic factorisation failed: {e:?}")))?;

@@ -203,14 +203,8 @@ fn widest_dim(rows: &[f64], d: usize, idx: &[u32]) -> (usize, f64) {
 /// Coordinates sorted by decreasing spread over the `m` rows (stable: lowest dim first
 /// on ties).
 fn spread_order(rows: &[f64], d: usize, m: usize) -> Vec<usize> {
-    let mut lo = vec![f64::INFINITY; d];
-    let mut hi = vec![f64::NEG_INFINITY; d];
-    for r in rows[..m * d].chunks_exact(d) {
-        for j in 0..d {
-            lo[j] = lo[j].min(r[j]);
-            hi[j] = hi[j].max(r[j]);
-        }
-    }
+    let all: Vec<u32> = (0..m as u32).collect();
+    let (lo, hi) = bbox(rows, d, &all);
     let mut dims: Vec<usize> = (0..d).collect();
     dims.sort_by(|&a, &b| (hi[b] - lo[b]).total_cmp(&(hi[a] - lo[a])).then(a.cmp(&b)));
     dims
@@ -308,14 +302,13 @@ impl LinfTree {
     }
 
     pub(crate) fn new_unchecked(data: &[f64], d: usize, m: usize) -> Self {
-        let all: Vec<u32> = (0..m as u32).collect();
         let dims = spread_order(data, d, m);
         let permuted: Vec<f64> = data
             .par_chunks(d)
             .flat_map_iter(|r| dims.iter().map(move |&j| r[j]))
             .collect();
         let mut tree = Self::empty(d, dims, m);
-        let mut idx = all;
+        let mut idx: Vec<u32> = (0..m as u32).collect();
         kd_order(&permuted, d, &mut idx, LEAF_SIZE);
         // `kd_order` and the node structure below use the same rule (median split of
         // the widest dimension until <= LEAF_SIZE), so nodes are contiguous ranges.
