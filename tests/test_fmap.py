@@ -294,3 +294,36 @@ def test_orientation_operators_core_is_thread_independent_and_checks_input(small
     nan[7, 2] = np.nan
     with pytest.raises(ValueError, match=r"`descriptors` must be finite"):
         _core.orientation_operators(F, spec.evecs, nan, 10)
+
+
+def test_solve_is_the_least_squares_minimiser_of_the_three_terms():
+    """The normal equations (Kronecker products) against lstsq on the stacked residuals."""
+    rng = np.random.default_rng(3)
+    k, d = 5, 4
+    As, At = rng.standard_normal((k, d)), rng.standard_normal((k, d))
+    ls, lt = np.sort(rng.random(k)) * 3, np.sort(rng.random(k)) * 2
+    Os, Ot = rng.standard_normal((d, k, k)), rng.standard_normal((d, k, k))
+    top = max(ls.max(), lt.max())
+    scale = np.mean([np.linalg.norm(o) for o in Os])
+    for sign in (1, -1, 0):
+
+        def residual(C, sign=sign):
+            r = [(C @ At - As).ravel()]
+            r.append(
+                np.sqrt(fmap.W_LAPLACIAN * d) * ((C @ np.diag(lt) - np.diag(ls) @ C) / top).ravel()
+            )
+            if sign:
+                w = np.sqrt(fmap.W_ORIENTATION) / scale
+                r += [w * (C @ o_t - sign * o_s @ C).ravel() for o_t, o_s in zip(Ot, Os)]
+            return np.concatenate(r)
+
+        # the residual is affine in C: its matrix column by column, its offset at C = 0
+        b = -residual(np.zeros((k, k)))
+        cols = []
+        for j in range(k * k):
+            E = np.zeros(k * k)
+            E[j] = 1.0
+            cols.append(residual(E.reshape(k, k)) + b)
+        want = np.linalg.lstsq(np.stack(cols, axis=1), b, rcond=None)[0].reshape(k, k)
+        got = fmap._solve(As, At, ls, lt, k, sign, (Os, Ot) if sign else None)
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-8 * np.abs(want).max())

@@ -335,9 +335,10 @@ def _solve(
         # ‖C Ot − s Os C‖²: (Ot Otᵀ ⊗ I) + (I ⊗ OsᵀOs) − s (Ot ⊗ Os + (Ot ⊗ Os)ᵀ)
         TT = np.einsum("dab,dcb->ac", Ot, Ot)
         SS = np.einsum("dba,dbc->ac", Os, Os)
-        X = np.zeros((k * k, k * k))
-        for o_t, o_s in zip(Ot, Os):
-            X += np.kron(o_t, o_s)
+        # X = Σ_d Ot_d ⊗ Os_d, (i k + j, l k + m) = Σ_d Ot_d[i, l] Os_d[j, m]: one product
+        d = len(Ot)
+        X = (Ot.reshape(d, k * k).T @ Os.reshape(d, k * k)).reshape(k, k, k, k)
+        X = X.transpose(0, 2, 1, 3).reshape(k * k, k * k)
         H += (W_ORIENTATION / scale**2) * (
             np.kron(TT, eye) + np.kron(eye, SS) - float(np.sign(orientation)) * (X + X.T)
         )
