@@ -53,8 +53,31 @@ fn push(best: &mut [(f32, u32); CANDIDATES], len: &mut usize, value: f32, index:
 /// Euclidean nearest row of `data` (m × d, row-major) for every row of `query` (n × d).
 ///
 /// Returns `(index, distance)`, ties to the lowest index. `threads: None` runs
-/// in rayon's global pool, `Some(t)` in a pool of `t` threads.
+/// in rayon's global pool, `Some(t)` in a pool of `t` threads. On CPUs with
+/// AVX-512 the fused kernel of `l2_avx512` runs (products and running minimum in
+/// registers); elsewhere [`l2_nearest_portable`]. Both give the exact nearest row
+/// up to single-precision near-ties.
 pub fn l2_nearest(
+    query: &[f64],
+    data: &[f64],
+    d: usize,
+    threads: Option<usize>,
+) -> Result<(Vec<i64>, Vec<f64>)> {
+    #[cfg(target_arch = "x86_64")]
+    if crate::l2_avx512::available() {
+        let n = check_points("query", query, d)?;
+        let m = check_points("data", data, d)?;
+        if m <= i32::MAX as usize {
+            return crate::pool::run_in_pool(threads, || {
+                Ok(crate::l2_avx512::nearest(query, data, d, n, m))
+            });
+        }
+    }
+    l2_nearest_portable(query, data, d, threads)
+}
+
+/// [`l2_nearest`] by blocked single-precision GEMM (`matrixmultiply`) on any CPU.
+pub fn l2_nearest_portable(
     query: &[f64],
     data: &[f64],
     d: usize,
@@ -247,11 +270,52 @@ mod tests {
             let (n, m) = (150, 1300);
             let q = lcg(d as u64, n * d);
             let x = lcg(1000 + d as u64, m * d);
-            let (idx, dist) = l2_nearest(&q, &x, d, Some(2)).unwrap();
-            for (r, (bi, bd)) in brute(&q, &x, d).into_iter().enumerate() {
-                assert_eq!(idx[r], bi, "d={d} row {r}");
-                assert!((dist[r] - bd).abs() <= 1e-12 * bd.max(1.0));
+            let want = brute(&q, &x, d);
+            // the dispatching search (the AVX-512 kernel where the CPU has it) and the
+            // portable one, both against brute force
+            for search in [l2_nearest, l2_nearest_portable] {
+                let (idx, dist) = search(&q, &x, d, Some(2)).unwrap();
+                for (r, &(bi, bd)) in want.iter().enumerate() {
+                    assert_eq!(idx[r], bi, "d={d} row {r}");
+                    assert!((dist[r] - bd).abs() <= 1e-12 * bd.max(1.0));
+                }
             }
+        }
+    }
+
+    #[test]
+    fn small_and_ragged_sizes_match_brute_force() {
+        // fewer data rows than one panel or one GEMM block, queries not a whole tile
+        for &(n, m, d) in &[
+            (1usize, 1usize, 3usize),
+            (7, 5, 2),
+            (9, 17, 64),
+            (65, 33, 8),
+            (3, 4100, 5),
+        ] {
+            let q = lcg(n as u64 + 31, n * d);
+            let x = lcg(m as u64 + 77, m * d);
+            let want = brute(&q, &x, d);
+            for search in [l2_nearest, l2_nearest_portable] {
+                let (idx, _) = search(&q, &x, d, None).unwrap();
+                let got: Vec<i64> = want.iter().map(|w| w.0).collect();
+                assert_eq!(idx, got, "n={n} m={m} d={d}");
+            }
+        }
+    }
+
+    #[test]
+    fn copies_in_one_lane_of_sixteen_resolve_to_the_lowest_index() {
+        // rows 3, 19, 35 and 51 are equal (one lane of the AVX-512 kernel's panels)
+        let d = 6;
+        let mut x = lcg(11, 200 * d);
+        let r = x[3 * d..4 * d].to_vec();
+        for j in [19usize, 35, 51] {
+            x[j * d..(j + 1) * d].copy_from_slice(&r);
+        }
+        let q: Vec<f64> = r.iter().map(|v| v - 2e-3).collect();
+        for search in [l2_nearest, l2_nearest_portable] {
+            assert_eq!(search(&q, &x, d, Some(2)).unwrap().0, vec![3]);
         }
     }
 

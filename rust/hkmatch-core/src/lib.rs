@@ -12,6 +12,8 @@ pub mod geodesic;
 mod graph;
 pub mod hkm;
 pub mod l2;
+#[cfg(target_arch = "x86_64")]
+mod l2_avx512;
 pub mod linf;
 pub mod ordering;
 pub mod pool;

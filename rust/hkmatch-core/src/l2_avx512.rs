@@ -1,0 +1,229 @@
+//! The Euclidean nearest-row search with AVX-512: distances and the running minimum
+//! fused in one kernel.
+//!
+//! The portable search in [`crate::l2`] writes a tile of `‖x‖² − 2 q·x` values with a
+//! GEMM and then scans it; at the 20–100 columns of spectral coordinates the tile's
+//! write and read cost as much as the products. Here eight queries are held against
+//! sixteen data rows (one 512-bit register per query) while the products accumulate,
+//! and the values go straight into a per-lane record of the two smallest. Data rows
+//! are stored in panels of sixteen, column-major inside the panel, so every step
+//! loads one register of data and broadcasts one query value per query.
+//!
+//! After the scan each query holds 32 single-precision candidates (the two smallest
+//! of every lane `j mod 16`). Those within single-precision rounding of the smallest
+//! are re-ranked with exact double-precision distances, ties to the lowest index.
+//! The answer is the exact nearest row unless three rows of one lane lie within
+//! rounding of it (near-ties). Queries run in parallel blocks; the result does not
+//! depend on the number of threads.
+
+use std::arch::x86_64::*;
+
+use rayon::prelude::*;
+
+/// Rows of a data panel (the lanes of one register).
+const LANES: usize = 16;
+/// Queries of one register tile.
+const TILE: usize = 12;
+/// Queries per parallel task.
+const QUERY_BLOCK: usize = 8 * TILE;
+/// Bytes of data panels scanned per pass over a query block (kept in L2).
+const CHUNK_BYTES: usize = 256 * 1024;
+
+/// Whether this CPU runs the kernel (checked once by `is_x86_feature_detected`).
+pub(crate) fn available() -> bool {
+    std::arch::is_x86_feature_detected!("avx512f")
+}
+
+fn sq_dist(a: &[f64], b: &[f64]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum()
+}
+
+/// Data rows in panels of `LANES`: panel `p` holds `d × LANES` values,
+/// `[k * LANES + lane] = x[p * LANES + lane][k]`; padding rows are zero with an
+/// infinite norm, so they are never the smallest.
+struct Panels {
+    values: Vec<f32>,
+    norms: Vec<f32>,
+    count: usize,
+}
+
+impl Panels {
+    fn new(data: &[f64], d: usize, m: usize) -> Self {
+        let count = m.div_ceil(LANES);
+        let mut values = vec![0f32; count * LANES * d];
+        let mut norms = vec![f32::INFINITY; count * LANES];
+        values
+            .par_chunks_mut(LANES * d)
+            .zip(norms.par_chunks_mut(LANES))
+            .enumerate()
+            .for_each(|(p, (panel, nrm))| {
+                for lane in 0..LANES.min(m - p * LANES) {
+                    let row = &data[(p * LANES + lane) * d..(p * LANES + lane + 1) * d];
+                    let mut s = 0f32;
+                    for (k, &v) in row.iter().enumerate() {
+                        let v = v as f32;
+                        panel[k * LANES + lane] = v;
+                        s += v * v;
+                    }
+                    nrm[lane] = s;
+                }
+            });
+        Panels {
+            values,
+            norms,
+            count,
+        }
+    }
+}
+
+/// The two smallest values of every lane and their rows, for the queries of one tile.
+struct Best {
+    v1: [[f32; LANES]; TILE],
+    v2: [[f32; LANES]; TILE],
+    i1: [[i32; LANES]; TILE],
+    i2: [[i32; LANES]; TILE],
+}
+
+impl Best {
+    fn new() -> Self {
+        Best {
+            v1: [[f32::INFINITY; LANES]; TILE],
+            v2: [[f32::INFINITY; LANES]; TILE],
+            i1: [[0; LANES]; TILE],
+            i2: [[0; LANES]; TILE],
+        }
+    }
+}
+
+/// Scan panels `p0..p1` for one tile of queries (`q`: `TILE × d`, row-major).
+///
+/// # Safety
+/// The CPU must support AVX-512F; `q` holds `TILE * d` values and `panels` the
+/// panels `p0..p1`.
+#[target_feature(enable = "avx512f")]
+unsafe fn scan(q: &[f32], d: usize, panels: &Panels, p0: usize, p1: usize, best: &mut Best) {
+    let iota = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
+    let minus_two = _mm512_set1_ps(-2.0);
+    let qp = q.as_ptr();
+    for p in p0..p1 {
+        let xp = panels.values.as_ptr().add(p * LANES * d);
+        let mut acc = [_mm512_setzero_ps(); TILE];
+        for k in 0..d {
+            let xv = _mm512_loadu_ps(xp.add(k * LANES));
+            for (r, a) in acc.iter_mut().enumerate() {
+                *a = _mm512_fmadd_ps(_mm512_set1_ps(*qp.add(r * d + k)), xv, *a);
+            }
+        }
+        let nv = _mm512_loadu_ps(panels.norms.as_ptr().add(p * LANES));
+        let idx = _mm512_add_epi32(_mm512_set1_epi32((p * LANES) as i32), iota);
+        for (r, a) in acc.iter().enumerate() {
+            let v = _mm512_fmadd_ps(*a, minus_two, nv);
+            let b1 = _mm512_loadu_ps(best.v1[r].as_ptr());
+            let b2 = _mm512_loadu_ps(best.v2[r].as_ptr());
+            // strictly smaller only: an equal value found later (higher row) stays behind
+            let lt1 = _mm512_cmp_ps_mask::<_CMP_LT_OQ>(v, b1);
+            let lt2 = _mm512_cmp_ps_mask::<_CMP_LT_OQ>(v, b2);
+            if lt2 == 0 {
+                continue;
+            }
+            let j1 = _mm512_loadu_si512(best.i1[r].as_ptr().cast());
+            let j2 = _mm512_loadu_si512(best.i2[r].as_ptr().cast());
+            // second: the old first where v beats the first, else v where it beats the second
+            let n2 = _mm512_mask_blend_ps(lt1, _mm512_mask_blend_ps(lt2, b2, v), b1);
+            let m2 = _mm512_mask_blend_epi32(lt1, _mm512_mask_blend_epi32(lt2, j2, idx), j1);
+            _mm512_storeu_ps(best.v2[r].as_mut_ptr(), n2);
+            _mm512_storeu_si512(best.i2[r].as_mut_ptr().cast(), m2);
+            _mm512_storeu_ps(best.v1[r].as_mut_ptr(), _mm512_mask_blend_ps(lt1, b1, v));
+            _mm512_storeu_si512(
+                best.i1[r].as_mut_ptr().cast(),
+                _mm512_mask_blend_epi32(lt1, j1, idx),
+            );
+        }
+    }
+}
+
+/// The exact nearest row among the candidates of query `r` of a tile.
+fn rerank(query: &[f64], data: &[f64], d: usize, best: &Best, r: usize, tol: f32) -> (i64, f64) {
+    let lo = best.v1[r].iter().fold(f32::INFINITY, |a, &b| a.min(b));
+    let (mut bi, mut bd) = (usize::MAX, f64::INFINITY);
+    let cands = best.v1[r]
+        .iter()
+        .zip(&best.i1[r])
+        .chain(best.v2[r].iter().zip(&best.i2[r]));
+    for (&v, &j) in cands {
+        if v.is_finite() && v <= lo + tol {
+            let j = j as usize;
+            let dd = sq_dist(query, &data[j * d..(j + 1) * d]);
+            if dd < bd || (dd == bd && j < bi) {
+                bd = dd;
+                bi = j;
+            }
+        }
+    }
+    (bi as i64, bd.sqrt())
+}
+
+/// `(index, distance)` of the nearest row of `data` (m × d) for every row of `query`.
+///
+/// The caller checks the shapes (n, m ≥ 1, m < 2^31) and [`available`], and runs this
+/// inside the thread pool it wants.
+pub(crate) fn nearest(
+    query: &[f64],
+    data: &[f64],
+    d: usize,
+    n: usize,
+    m: usize,
+) -> (Vec<i64>, Vec<f64>) {
+    let panels = Panels::new(data, d, m);
+    let max_norm = panels.norms[..m.min(panels.norms.len())]
+        .iter()
+        .fold(0f32, |a, &b| if b.is_finite() { a.max(b) } else { a });
+    // rounding of the f32 values ‖x‖² − 2 q·x: the conversions and a d-term dot
+    // product, each within d·2⁻²⁴ of (‖q‖² + ‖x‖²); eight times that as the margin
+    let rel = 8.0 * (d as f32 + 2.0) * f32::EPSILON / 2.0;
+    let chunk = (CHUNK_BYTES / (4 * LANES * d)).max(1);
+    let mut index = vec![0i64; n];
+    let mut dist = vec![0f64; n];
+    index
+        .par_chunks_mut(QUERY_BLOCK)
+        .zip(dist.par_chunks_mut(QUERY_BLOCK))
+        .enumerate()
+        .for_each(|(b, (idx_out, dist_out))| {
+            let q0 = b * QUERY_BLOCK;
+            let nq = idx_out.len();
+            let tiles = nq.div_ceil(TILE);
+            // the block's queries in f32, padded to whole tiles with zero rows
+            let mut q32 = vec![0f32; tiles * TILE * d];
+            for (i, v) in query[q0 * d..(q0 + nq) * d].iter().enumerate() {
+                q32[i] = *v as f32;
+            }
+            let mut best: Vec<Best> = (0..tiles).map(|_| Best::new()).collect();
+            for p0 in (0..panels.count).step_by(chunk) {
+                let p1 = (p0 + chunk).min(panels.count);
+                for (t, bt) in best.iter_mut().enumerate() {
+                    // SAFETY: `available()` was checked by the caller; the tile holds
+                    // TILE * d values and p1 <= panels.count.
+                    unsafe {
+                        scan(
+                            &q32[t * TILE * d..(t + 1) * TILE * d],
+                            d,
+                            &panels,
+                            p0,
+                            p1,
+                            bt,
+                        )
+                    };
+                }
+            }
+            for i in 0..nq {
+                let (t, r) = (i / TILE, i % TILE);
+                let qr = &query[(q0 + i) * d..(q0 + i + 1) * d];
+                let qn: f32 = q32[i * d..(i + 1) * d].iter().map(|v| v * v).sum();
+                let tol = rel * (qn + max_norm);
+                let (bi, bd) = rerank(qr, data, d, &best[t], r, tol);
+                idx_out[i] = bi;
+                dist_out[i] = bd;
+            }
+        });
+    (index, dist)
+}
