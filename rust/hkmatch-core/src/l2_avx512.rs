@@ -3,7 +3,7 @@
 //!
 //! The portable search in [`crate::l2`] writes a tile of `‖x‖² − 2 q·x` values with a
 //! GEMM and then scans it; at the 20–100 columns of spectral coordinates the tile's
-//! write and read cost as much as the products. Here eight queries are held against
+//! write and read cost as much as the products. Here twelve queries (`TILE`) are held against
 //! sixteen data rows (one 512-bit register per query) while the products accumulate,
 //! and the values go straight into a per-lane record of the two smallest. Data rows
 //! are stored in panels of sixteen, column-major inside the panel, so every step
