@@ -161,33 +161,3 @@ def test_fit_is_the_weighted_least_squares_map():
         want = np.linalg.lstsq(sw * A[:, :ki], sw * B, rcond=None)[0]
         np.testing.assert_allclose(_fit(A[:, :ki], B, w, True), want, atol=1e-10)
         np.testing.assert_allclose(_fit(A[:, :ki], B, w, False), A[:, :ki].T @ (w[:, None] * B))
-
-
-def test_iterations_run_on_a_growing_share_of_the_samples(
-    figure_pair, figure_source, figure_target, monkeypatch
-):
-    """With max_vertices m, iteration k_i searches max(ceil(m k_i / k), floor) samples per shape."""
-    import hkmatch.refine as R
-
-    monkeypatch.setattr(R, "MIN_ITERATION_VERTICES", 1000)  # the figure has 1990 vertices
-    seen = []
-    real = R._nearest
-
-    def spy(q, d):
-        seen.append((q.shape, d.shape))
-        return real(q, d)
-
-    monkeypatch.setattr(R, "_nearest", spy)
-    noisy = _noisy(figure_target, figure_pair.truth, steps=3)
-    m = 1800
-    out = refine_map(figure_source, figure_target, noisy, k=20, k0=8, step=4, max_vertices=m)
-    # forward searches of k_i = 8, 12, 16 (each followed by its backward one), then the
-    # last step's exhaustive search of the samples
-    want = [max(-(-m * ki // 20), min(m, 1000)) for ki in (8, 12, 16)]
-    assert want == [1000, 1080, 1440]
-    assert [q for q, _ in seen[:6:2]] == [(w, ki) for w, ki in zip(want, (8, 12, 16))]
-    assert [d for _, d in seen[:6:2]] == [(w, ki) for w, ki in zip(want, (8, 12, 16))]
-    assert seen[6][0] == (m, 20)
-    pts = hkmatch.evaluate.farthest_point_sampling(figure_source, 256)
-    before = _mean_error(figure_target, noisy, figure_pair.truth, pts)
-    assert _mean_error(figure_target, out, figure_pair.truth, pts) < 0.5 * before

@@ -19,17 +19,10 @@ onto the orthogonal matrices (Procrustes, through an SVD): the functional map of
 near-isometry is nearly orthogonal, and the projection keeps a noisy initial map
 from shrinking the coarse coefficients.
 
-For large meshes, ``max_vertices`` runs every iteration but the last on at most that
-many vertices of each shape (spread along a Z-order curve; C is then a weighted
-least-squares fit), and the last step starts every source vertex from the image of its
-nearest sample and descends greedily on the target's edge graph, so no step costs
-``n_s x n_t``.  The iteration at ``kᵢ`` eigenpairs uses the share ``kᵢ / k`` of those
-samples (at least ``MIN_ITERATION_VERTICES``): a fixed number of samples per column of
-``C``, so the searches, ``O(n² kᵢ)``, cost about 56 % of what equal samples cost.
-Measured with the defaults (``hkmatch bench``, 5000 samples): refinement 1.40 -> 0.79 s
-per SCAPE pair, 1.49 -> 0.87 s per TOSCA pair, mean error 0.0387 -> 0.0386 and
-0.0331 -> 0.0328.  Shapes that fit in ``max_vertices`` keep every vertex in every
-iteration (on faust_r the shares cost one pair 0.026 -> 0.049).
+For large meshes, ``max_vertices`` runs every iteration but the last on that many
+vertices of each shape (spread along a Z-order curve; C is then a weighted least-squares
+fit), and the last step starts every source vertex from the image of its nearest sample
+and descends greedily on the target's edge graph, so no step costs ``n_s x n_t``.
 
 Measured (SCAPE, 12 pairs, 12.5k vertices, k = 100, defaults k0 = 20, step = 4, one
 BLAS thread on a busy 2-core machine): mean error 0.127 -> 0.081 with every vertex in
@@ -64,14 +57,6 @@ from . import _core, _threads
 from .shape import InputError, Shape
 
 __all__ = ["refine_map"]
-
-#: on samples (``max_vertices`` below the vertex count), iteration ``kᵢ < k`` runs on
-#: ``kᵢ / k`` of the samples of each shape, but never on fewer than this many: samples
-#: about 0.02 √area apart, the accuracy the refinement reaches.  Sparser samples
-#: quantise the images, and the early iterations, which place the parts, then went
-#: wrong on some pairs (with 1000: SCAPE mesh028 -> mesh018 0.041 -> 0.114,
-#: mesh067 -> mesh001 0.022 -> 0.065)
-MIN_ITERATION_VERTICES = 2500
 
 
 def _int_arg(value: Any, name: str, lo: int) -> int:
@@ -167,37 +152,23 @@ def _neighbour_table(shape: Shape) -> np.ndarray:
     return table
 
 
-class _Spread:
-    """Subsets of ``ids`` of any size, spread over the surface.
-
-    Stratified along one Morton (Z-order) curve of the positions: a subset of ``m``
-    takes every ``len(ids) / m``-th vertex in that order, ``O(n log n)`` once where
-    farthest-point sampling of 20k points would be slow.
-    """
-
-    def __init__(self, V: np.ndarray, ids: np.ndarray) -> None:
-        P = V[ids]
-        lo = P.min(axis=0)
-        span = float((P.max(axis=0) - lo).max()) or 1.0
-        q = np.clip(((P - lo) / span * 1023).astype(np.int64), 0, 1023)
-        code = np.zeros(len(P), dtype=np.int64)
-        for bit in range(10):
-            for axis in range(3):
-                code |= ((q[:, axis] >> bit) & 1) << (3 * bit + axis)
-        self.ids = ids
-        self.order = ids[np.argsort(code, kind="stable")]
-
-    def __call__(self, m: int) -> np.ndarray:
-        """``m`` of the ids (all of them when there are no more), sorted."""
-        if m >= self.ids.size:
-            return self.ids
-        pick = np.linspace(0, self.order.size - 1, m).round().astype(np.int64)
-        return np.sort(self.order[pick])
-
-
 def _subsample(V: np.ndarray, candidates: np.ndarray, m: int) -> np.ndarray:
-    """``m`` of ``candidates`` spread over the surface (see :class:`_Spread`)."""
-    return candidates if m >= candidates.size else _Spread(V, candidates)(m)
+    """``m`` of ``candidates`` spread over the surface (stratified along a Z-order curve)."""
+    if m >= candidates.size:
+        return candidates
+    # stratified along a Morton (Z-order) curve of the positions: every j-th vertex in
+    # that order, O(n log n) where farthest-point sampling of 20k points would be slow
+    P = V[candidates]
+    lo = P.min(axis=0)
+    span = float((P.max(axis=0) - lo).max()) or 1.0
+    q = np.clip(((P - lo) / span * 1023).astype(np.int64), 0, 1023)
+    code = np.zeros(len(P), dtype=np.int64)
+    for bit in range(10):
+        for axis in range(3):
+            code |= ((q[:, axis] >> bit) & 1) << (3 * bit + axis)
+    order = candidates[np.argsort(code, kind="stable")]
+    pick = np.linspace(0, order.size - 1, m).round().astype(np.int64)
+    return np.sort(order[pick])
 
 
 def _fit(A: np.ndarray, B: np.ndarray, w: np.ndarray, subsampled: bool) -> np.ndarray:
@@ -217,8 +188,8 @@ def read_rows(
 
     ``query``: the matched referenced source vertices; ``n_data``: the referenced
     target vertices.  With ``max_vertices`` below either count, every iteration but
-    the last runs on (a share of) ``max_vertices`` samples of ``query`` and the last
-    starts from their images, so a caller may map just these.
+    the last runs on ``max_vertices`` samples of ``query`` and the last starts from
+    their images, so a caller may map just these.
     """
     if max_vertices is None or max(query.size, n_data) <= max_vertices:
         return None
@@ -260,12 +231,10 @@ def refine_map(
     orthogonal_init : bool
         Project the first functional map onto the orthogonal matrices (default).
     max_vertices : int, optional
-        When either shape has more referenced vertices than this, the iterations run
-        on ``max_vertices`` vertices of each shape spread over the surface (the
-        functional map is then a least-squares fit on them) and only the last step
-        maps every source vertex; the iteration at ``kᵢ`` eigenpairs runs on
-        ``max(⌈kᵢ / k · m⌉, min(m, MIN_ITERATION_VERTICES))`` of those ``m`` vertices
-        of each shape.  Default: all vertices in every iteration.
+        When the source has more referenced vertices than this, the iterations
+        below ``k`` run on ``max_vertices`` source vertices spread over the surface
+        (the functional map is then a least-squares fit on them) and only the last
+        step maps every source vertex.  Default: all vertices in every iteration.
     points : (p,) int64, optional
         Only these source vertices need a refined image (the last step maps just
         them; every other vertex keeps its initial image).  Default: all.
@@ -289,8 +258,8 @@ def refine_map(
     -----
     Cost per iteration: the functional map is ``O(n_s k²)``; the map recovery is a
     nearest-neighbour search of ``n_s`` queries among ``n_t`` points in ``kᵢ``
-    dimensions (the Rust core's search, ``O(n_s n_t kᵢ)``; ``max_vertices`` bounds
-    ``n_s`` and ``n_t`` for all iterations but the last).  Bidirectional
+    dimensions (the Rust core's blocked matrix-product search, ``O(n_s n_t kᵢ)``;
+    ``max_vertices`` bounds ``n_s`` for all iterations but the last).  Bidirectional
     refinement doubles the cost of every iteration but the last.
     """
     if not isinstance(source, Shape):
@@ -356,25 +325,13 @@ def refine_map(
         assert max_vertices is not None  # read_rows samples only below max_vertices
         sample = rows
         data_it = _subsample(target.V, data, max_vertices)
-    sizes = list(range(k0, k, step)) + [k]
-    mass_t = target.laplacian()[1].diagonal()
-    spread_s, spread_t = _Spread(source.V, sample), _Spread(target.V, data_it)
-
-    def vertices(ki: int) -> tuple[np.ndarray, np.ndarray]:
-        # on samples: a share ki / k of them, at least MIN_ITERATION_VERTICES (a shape
-        # covered whole keeps every vertex, and the exact quadrature fit, throughout)
-        if not subsampled:
-            return sample, data_it
-
-        def share(spread: _Spread) -> np.ndarray:
-            n = spread.ids.size
-            return spread(max(-(-n * ki // k), min(n, MIN_ITERATION_VERTICES)))
-
-        return share(spread_s), share(spread_t)
-
-    S, D = vertices(sizes[0])  # the source and target vertices of the current maps
-    T = T0[S]
+    w = mass[sample]
+    T = T0[sample]
+    # the map back: from the target's (sampled) vertices onto the source's
+    w_back = target.laplacian()[1].diagonal()[data_it]
     T_back: np.ndarray | None = None
+
+    sizes = list(range(k0, k, step)) + [k]
     # the iterations alternate small products with the core's searches: one BLAS
     # thread for them (the last step's large product gets the budget back)
     serial = contextlib.ExitStack()
@@ -386,20 +343,18 @@ def refine_map(
                 serial.close()
             # only pairs that land on referenced target vertices inform C
             ok = target.referenced[T]
-            Sk = S[ok]
-            C = _fit(phi_s[Sk, :ki], phi_t[T[ok], :ki], mass[Sk], S.size < query.size)
+            C = _fit(phi_s[sample[ok], :ki], phi_t[T[ok], :ki], w[ok], subsampled)
             if it == 0 and orthogonal_init:
                 U, _, Vt = np.linalg.svd(C)
                 C = U @ Vt
             if T_back is not None:
                 # Φt C' ≈ Φs[T'] and C' ≈ Cᵀ: the mean of both fits
-                C_back = _fit(phi_t[D, :ki], phi_s[T_back, :ki], mass_t[D], D.size < data.size)
+                C_back = _fit(phi_t[data_it, :ki], phi_s[T_back, :ki], w_back, subsampled)
                 C = 0.5 * (C + C_back.T)
             if not last:
-                S, D = vertices(ki)
-                T = D[_nearest(phi_s[S, :ki] @ C, phi_t[D, :ki])]
+                T = data_it[_nearest(phi_s[sample, :ki] @ C, phi_t[data_it, :ki])]
                 if bidirectional:
-                    T_back = S[_nearest(phi_t[D, :ki] @ C.T, phi_s[S, :ki])]
+                    T_back = sample[_nearest(phi_t[data_it, :ki] @ C.T, phi_s[sample, :ki])]
             elif not subsampled:
                 out[final] = data[_nearest(phi_s[final, :ki] @ C, phi_t[data, :ki])]
             else:
