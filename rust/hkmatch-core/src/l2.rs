@@ -95,73 +95,81 @@ pub fn l2_nearest_portable(
             .par_chunks(d)
             .map(|r| r.iter().map(|v| v * v).sum())
             .collect();
-        let mut index = vec![0i64; n];
-        let mut dist = vec![0f64; n];
-        index
-            .par_chunks_mut(QUERY_BLOCK)
-            .zip(dist.par_chunks_mut(QUERY_BLOCK))
-            .enumerate()
-            .for_each(|(b, (idx_out, dist_out))| {
-                let q0 = b * QUERY_BLOCK;
-                let nq = idx_out.len();
-                let qb = &q32[q0 * d..(q0 + nq) * d];
-                let mut tile = vec![0f32; nq * DATA_BLOCK];
-                let mut best = vec![[(f32::INFINITY, 0u32); CANDIDATES]; nq];
-                let mut lens = vec![0usize; nq];
-                for x0 in (0..m).step_by(DATA_BLOCK) {
-                    let nx = DATA_BLOCK.min(m - x0);
-                    // SAFETY: qb is nq × d row-major, the data block nx × d row-major read
-                    // as its transpose (d × nx: row stride 1, column stride d), tile nq × nx
-                    // with row stride nx; all in bounds by construction.
-                    unsafe {
-                        matrixmultiply::sgemm(
-                            nq,
-                            d,
-                            nx,
-                            -2.0,
-                            qb.as_ptr(),
-                            d as isize,
-                            1,
-                            x32[x0 * d..].as_ptr(),
-                            1,
-                            d as isize,
-                            0.0,
-                            tile.as_mut_ptr(),
-                            nx as isize,
-                            1,
-                        );
-                    }
-                    let nb = &norms[x0..x0 + nx];
-                    for r in 0..nq {
-                        let row = &tile[r * nx..(r + 1) * nx];
-                        let (bst, len) = (&mut best[r], &mut lens[r]);
-                        for (j, (&g, &s)) in row.iter().zip(nb).enumerate() {
-                            let v = g + s;
-                            if *len < CANDIDATES || v < bst[CANDIDATES - 1].0 {
-                                push(bst, len, v, (x0 + j) as u32);
-                            }
-                        }
-                    }
+        Ok(by_query_blocks(n, QUERY_BLOCK, |q0, idx_out, dist_out| {
+            let nq = idx_out.len();
+            let qb = &q32[q0 * d..(q0 + nq) * d];
+            let mut tile = vec![0f32; nq * DATA_BLOCK];
+            let mut best = vec![[(f32::INFINITY, 0u32); CANDIDATES]; nq];
+            let mut lens = vec![0usize; nq];
+            for x0 in (0..m).step_by(DATA_BLOCK) {
+                let nx = DATA_BLOCK.min(m - x0);
+                // SAFETY: qb is nq × d row-major, the data block nx × d row-major read
+                // as its transpose (d × nx: row stride 1, column stride d), tile nq × nx
+                // with row stride nx; all in bounds by construction.
+                unsafe {
+                    matrixmultiply::sgemm(
+                        nq,
+                        d,
+                        nx,
+                        -2.0,
+                        qb.as_ptr(),
+                        d as isize,
+                        1,
+                        x32[x0 * d..].as_ptr(),
+                        1,
+                        d as isize,
+                        0.0,
+                        tile.as_mut_ptr(),
+                        nx as isize,
+                        1,
+                    );
                 }
-                // exact re-ranking of the candidates in double precision
+                let nb = &norms[x0..x0 + nx];
                 for r in 0..nq {
-                    let qr = &query[(q0 + r) * d..(q0 + r + 1) * d];
-                    let mut bi = usize::MAX;
-                    let mut bd = f64::INFINITY;
-                    for &(_, j) in &best[r][..lens[r]] {
-                        let j = j as usize;
-                        let dd = sq_dist(qr, &data[j * d..(j + 1) * d]);
-                        if dd < bd || (dd == bd && j < bi) {
-                            bd = dd;
-                            bi = j;
+                    let row = &tile[r * nx..(r + 1) * nx];
+                    let (bst, len) = (&mut best[r], &mut lens[r]);
+                    for (j, (&g, &s)) in row.iter().zip(nb).enumerate() {
+                        let v = g + s;
+                        if *len < CANDIDATES || v < bst[CANDIDATES - 1].0 {
+                            push(bst, len, v, (x0 + j) as u32);
                         }
                     }
-                    idx_out[r] = bi as i64;
-                    dist_out[r] = bd.sqrt();
                 }
-            });
-        Ok((index, dist))
+            }
+            // exact re-ranking of the candidates in double precision
+            for r in 0..nq {
+                let qr = &query[(q0 + r) * d..(q0 + r + 1) * d];
+                let mut bi = usize::MAX;
+                let mut bd = f64::INFINITY;
+                for &(_, j) in &best[r][..lens[r]] {
+                    let j = j as usize;
+                    let dd = sq_dist(qr, &data[j * d..(j + 1) * d]);
+                    if dd < bd || (dd == bd && j < bi) {
+                        bd = dd;
+                        bi = j;
+                    }
+                }
+                idx_out[r] = bi as i64;
+                dist_out[r] = bd.sqrt();
+            }
+        }))
     })
+}
+
+/// `(index, distance)` of `n` queries, filled in parallel blocks of `block`:
+/// `fill(q0, index, distance)` writes the block of queries `q0..q0 + index.len()`.
+pub(crate) fn by_query_blocks<F>(n: usize, block: usize, fill: F) -> (Vec<i64>, Vec<f64>)
+where
+    F: Fn(usize, &mut [i64], &mut [f64]) + Sync + Send,
+{
+    let mut index = vec![0i64; n];
+    let mut dist = vec![0f64; n];
+    index
+        .par_chunks_mut(block)
+        .zip(dist.par_chunks_mut(block))
+        .enumerate()
+        .for_each(|(b, (idx_out, dist_out))| fill(b * block, idx_out, dist_out));
+    (index, dist)
 }
 
 /// Steps after which a descent stops even if it could still move (a safeguard: every
@@ -252,6 +260,15 @@ mod tests {
             .collect()
     }
 
+    /// Row `from` of `x` (rows of `d`) copied over the rows `to`; returns the row.
+    fn copy_row(x: &mut [f64], d: usize, from: usize, to: &[usize]) -> Vec<f64> {
+        let row = x[from * d..(from + 1) * d].to_vec();
+        for &j in to {
+            x[j * d..(j + 1) * d].copy_from_slice(&row);
+        }
+        row
+    }
+
     fn lcg(seed: u64, len: usize) -> Vec<f64> {
         let mut s = seed;
         (0..len)
@@ -309,10 +326,7 @@ mod tests {
         // rows 3, 19, 35 and 51 are equal (one lane of the AVX-512 kernel's panels)
         let d = 6;
         let mut x = lcg(11, 200 * d);
-        let r = x[3 * d..4 * d].to_vec();
-        for j in [19usize, 35, 51] {
-            x[j * d..(j + 1) * d].copy_from_slice(&r);
-        }
+        let r = copy_row(&mut x, d, 3, &[19, 35, 51]);
         let q: Vec<f64> = r.iter().map(|v| v - 2e-3).collect();
         for search in [l2_nearest, l2_nearest_portable] {
             assert_eq!(search(&q, &x, d, Some(2)).unwrap().0, vec![3]);
@@ -378,10 +392,7 @@ mod tests {
         let d = 4;
         let mut x = lcg(7, 3000 * d);
         // rows 100, 2000 and 2999 are copies of row 5: exact ties
-        let r5 = x[5 * d..6 * d].to_vec();
-        for j in [100usize, 2000, 2999] {
-            x[j * d..(j + 1) * d].copy_from_slice(&r5);
-        }
+        let r5 = copy_row(&mut x, d, 5, &[100, 2000, 2999]);
         let q = r5.iter().map(|v| v + 1e-3).collect::<Vec<_>>();
         let (idx, _) = l2_nearest(&q, &x, d, Some(1)).unwrap();
         assert_eq!(idx, vec![5]);

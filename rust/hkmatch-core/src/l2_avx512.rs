@@ -182,48 +182,40 @@ pub(crate) fn nearest(
     // product, each within d·2⁻²⁴ of (‖q‖² + ‖x‖²); eight times that as the margin
     let rel = 8.0 * (d as f32 + 2.0) * f32::EPSILON / 2.0;
     let chunk = (CHUNK_BYTES / (4 * LANES * d)).max(1);
-    let mut index = vec![0i64; n];
-    let mut dist = vec![0f64; n];
-    index
-        .par_chunks_mut(QUERY_BLOCK)
-        .zip(dist.par_chunks_mut(QUERY_BLOCK))
-        .enumerate()
-        .for_each(|(b, (idx_out, dist_out))| {
-            let q0 = b * QUERY_BLOCK;
-            let nq = idx_out.len();
-            let tiles = nq.div_ceil(TILE);
-            // the block's queries in f32, padded to whole tiles with zero rows
-            let mut q32 = vec![0f32; tiles * TILE * d];
-            for (i, v) in query[q0 * d..(q0 + nq) * d].iter().enumerate() {
-                q32[i] = *v as f32;
+    crate::l2::by_query_blocks(n, QUERY_BLOCK, |q0, idx_out, dist_out| {
+        let nq = idx_out.len();
+        let tiles = nq.div_ceil(TILE);
+        // the block's queries in f32, padded to whole tiles with zero rows
+        let mut q32 = vec![0f32; tiles * TILE * d];
+        for (i, v) in query[q0 * d..(q0 + nq) * d].iter().enumerate() {
+            q32[i] = *v as f32;
+        }
+        let mut best: Vec<Best> = (0..tiles).map(|_| Best::new()).collect();
+        for p0 in (0..panels.count).step_by(chunk) {
+            let p1 = (p0 + chunk).min(panels.count);
+            for (t, bt) in best.iter_mut().enumerate() {
+                // SAFETY: `available()` was checked by the caller; the tile holds
+                // TILE * d values and p1 <= panels.count.
+                unsafe {
+                    scan(
+                        &q32[t * TILE * d..(t + 1) * TILE * d],
+                        d,
+                        &panels,
+                        p0,
+                        p1,
+                        bt,
+                    )
+                };
             }
-            let mut best: Vec<Best> = (0..tiles).map(|_| Best::new()).collect();
-            for p0 in (0..panels.count).step_by(chunk) {
-                let p1 = (p0 + chunk).min(panels.count);
-                for (t, bt) in best.iter_mut().enumerate() {
-                    // SAFETY: `available()` was checked by the caller; the tile holds
-                    // TILE * d values and p1 <= panels.count.
-                    unsafe {
-                        scan(
-                            &q32[t * TILE * d..(t + 1) * TILE * d],
-                            d,
-                            &panels,
-                            p0,
-                            p1,
-                            bt,
-                        )
-                    };
-                }
-            }
-            for i in 0..nq {
-                let (t, r) = (i / TILE, i % TILE);
-                let qr = &query[(q0 + i) * d..(q0 + i + 1) * d];
-                let qn: f32 = q32[i * d..(i + 1) * d].iter().map(|v| v * v).sum();
-                let tol = rel * (qn + max_norm);
-                let (bi, bd) = rerank(qr, data, d, &best[t], r, tol);
-                idx_out[i] = bi;
-                dist_out[i] = bd;
-            }
-        });
-    (index, dist)
+        }
+        for i in 0..nq {
+            let (t, r) = (i / TILE, i % TILE);
+            let qr = &query[(q0 + i) * d..(q0 + i + 1) * d];
+            let qn: f32 = q32[i * d..(i + 1) * d].iter().map(|v| v * v).sum();
+            let tol = rel * (qn + max_norm);
+            let (bi, bd) = rerank(qr, data, d, &best[t], r, tol);
+            idx_out[i] = bi;
+            dist_out[i] = bd;
+        }
+    })
 }
