@@ -200,11 +200,10 @@ fn widest_dim(rows: &[f64], d: usize, idx: &[u32]) -> (usize, f64) {
     best
 }
 
-/// Coordinates sorted by decreasing spread over the `m` rows (stable: lowest dim first
-/// on ties).
-fn spread_order(rows: &[f64], d: usize, m: usize) -> Vec<usize> {
-    let all: Vec<u32> = (0..m as u32).collect();
-    let (lo, hi) = bbox(rows, d, &all);
+/// Coordinates sorted by decreasing spread over the rows `idx` (stable: lowest dim
+/// first on ties).
+fn spread_order(rows: &[f64], d: usize, idx: &[u32]) -> Vec<usize> {
+    let (lo, hi) = bbox(rows, d, idx);
     let mut dims: Vec<usize> = (0..d).collect();
     dims.sort_by(|&a, &b| (hi[b] - lo[b]).total_cmp(&(hi[a] - lo[a])).then(a.cmp(&b)));
     dims
@@ -278,7 +277,8 @@ impl LinfTree {
     pub(crate) fn from_leaf_rows(mut rows: Vec<f64>, d: usize, index: Vec<u32>) -> Self {
         let m = index.len();
         debug_assert_eq!(rows.len(), m * d);
-        let dims = spread_order(&rows, d, m);
+        let pos: Vec<u32> = (0..m as u32).collect();
+        let dims = spread_order(&rows, d, &pos);
         rows.par_chunks_mut(d).for_each_init(
             || vec![0.0f64; d],
             |tmp, r| {
@@ -289,7 +289,6 @@ impl LinfTree {
             },
         );
         let mut tree = Self::empty(d, dims, m);
-        let pos: Vec<u32> = (0..m as u32).collect();
         tree.build_nodes(&rows, &pos, 0);
         tree.points = rows;
         tree.index = index;
@@ -302,13 +301,13 @@ impl LinfTree {
     }
 
     pub(crate) fn new_unchecked(data: &[f64], d: usize, m: usize) -> Self {
-        let dims = spread_order(data, d, m);
+        let mut idx: Vec<u32> = (0..m as u32).collect();
+        let dims = spread_order(data, d, &idx);
         let permuted: Vec<f64> = data
             .par_chunks(d)
             .flat_map_iter(|r| dims.iter().map(move |&j| r[j]))
             .collect();
         let mut tree = Self::empty(d, dims, m);
-        let mut idx: Vec<u32> = (0..m as u32).collect();
         kd_order(&permuted, d, &mut idx, LEAF_SIZE);
         // `kd_order` and the node structure below use the same rule (median split of
         // the widest dimension until <= LEAF_SIZE), so nodes are contiguous ranges.
