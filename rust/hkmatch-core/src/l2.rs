@@ -30,6 +30,26 @@ fn sq_dist(a: &[f64], b: &[f64]) -> f64 {
     a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum()
 }
 
+/// `(index, distance)` of the row of `data` (rows of `d`) among `candidates` nearest
+/// to `q`, in double precision, ties to the lowest index: the exact re-ranking of a
+/// single-precision search's candidates.
+pub(crate) fn closest(
+    q: &[f64],
+    data: &[f64],
+    d: usize,
+    candidates: impl IntoIterator<Item = usize>,
+) -> (i64, f64) {
+    let (mut bi, mut bd) = (usize::MAX, f64::INFINITY);
+    for j in candidates {
+        let dd = sq_dist(q, &data[j * d..(j + 1) * d]);
+        if dd < bd || (dd == bd && j < bi) {
+            bd = dd;
+            bi = j;
+        }
+    }
+    (bi as i64, bd.sqrt())
+}
+
 /// Insert `(value, index)` into the ascending list `best` of at most `CANDIDATES`.
 #[inline]
 fn push(best: &mut [(f32, u32); CANDIDATES], len: &mut usize, value: f32, index: u32) {
@@ -139,18 +159,8 @@ pub fn l2_nearest_portable(
             // exact re-ranking of the candidates in double precision
             for r in 0..nq {
                 let qr = &query[(q0 + r) * d..(q0 + r + 1) * d];
-                let mut bi = usize::MAX;
-                let mut bd = f64::INFINITY;
-                for &(_, j) in &best[r][..lens[r]] {
-                    let j = j as usize;
-                    let dd = sq_dist(qr, &data[j * d..(j + 1) * d]);
-                    if dd < bd || (dd == bd && j < bi) {
-                        bd = dd;
-                        bi = j;
-                    }
-                }
-                idx_out[r] = bi as i64;
-                dist_out[r] = bd.sqrt();
+                let cands = best[r][..lens[r]].iter().map(|&(_, j)| j as usize);
+                (idx_out[r], dist_out[r]) = closest(qr, data, d, cands);
             }
         }))
     })

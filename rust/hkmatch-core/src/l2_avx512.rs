@@ -34,10 +34,6 @@ pub(crate) fn available() -> bool {
     std::arch::is_x86_feature_detected!("avx512f")
 }
 
-fn sq_dist(a: &[f64], b: &[f64]) -> f64 {
-    a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum()
-}
-
 /// Data rows in panels of `LANES`: panel `p` holds `d × LANES` values,
 /// `[k * LANES + lane] = x[p * LANES + lane][k]`; padding rows are zero with an
 /// infinite norm, so they are never the smallest.
@@ -142,25 +138,17 @@ unsafe fn scan(q: &[f32], d: usize, panels: &Panels, p0: usize, p1: usize, best:
     }
 }
 
-/// The exact nearest row among the candidates of query `r` of a tile.
+/// The exact nearest row among the candidates of query `r` of a tile: those within
+/// `tol` of the smallest single-precision value.
 fn rerank(query: &[f64], data: &[f64], d: usize, best: &Best, r: usize, tol: f32) -> (i64, f64) {
     let lo = best.v1[r].iter().fold(f32::INFINITY, |a, &b| a.min(b));
-    let (mut bi, mut bd) = (usize::MAX, f64::INFINITY);
     let cands = best.v1[r]
         .iter()
         .zip(&best.i1[r])
-        .chain(best.v2[r].iter().zip(&best.i2[r]));
-    for (&v, &j) in cands {
-        if v.is_finite() && v <= lo + tol {
-            let j = j as usize;
-            let dd = sq_dist(query, &data[j * d..(j + 1) * d]);
-            if dd < bd || (dd == bd && j < bi) {
-                bd = dd;
-                bi = j;
-            }
-        }
-    }
-    (bi as i64, bd.sqrt())
+        .chain(best.v2[r].iter().zip(&best.i2[r]))
+        .filter(|&(&v, _)| v.is_finite() && v <= lo + tol)
+        .map(|(_, &j)| j as usize);
+    crate::l2::closest(query, data, d, cands)
 }
 
 /// `(index, distance)` of the nearest row of `data` (m × d) for every row of `query`.
@@ -175,7 +163,7 @@ pub(crate) fn nearest(
     m: usize,
 ) -> (Vec<i64>, Vec<f64>) {
     let panels = Panels::new(data, d, m);
-    let max_norm = panels.norms[..m.min(panels.norms.len())]
+    let max_norm = panels.norms[..m]
         .iter()
         .fold(0f32, |a, &b| if b.is_finite() { a.max(b) } else { a });
     // rounding of the f32 values ‖x‖² − 2 q·x: the conversions and a d-term dot
