@@ -53,7 +53,8 @@ def main() -> None:
         m = hkmatch.match(s, t, threads=args.threads)
         return time.perf_counter() - t0, m.timings
 
-    L, M = hkmatch.Shape.load(paths[0]).laplacian()
+    first = hkmatch.Shape.load(paths[0])
+    L, M = first.laplacian()
     t0 = time.perf_counter()
     spla.eigsh(L.tocsc(), 100, M.tocsc(), sigma=-1e-3)
     base = time.perf_counter() - t0
@@ -64,7 +65,7 @@ def main() -> None:
         cached = [run(cache) for _ in range(args.repeat)]
     med_e2e = statistics.median(e2e)
     med_cached = statistics.median(c[0] for c in cached)
-    n = hkmatch.Shape.load(paths[0]).n_vertices
+    n = first.n_vertices
     print(f"{args.source} -> {args.target} ({n} vertices), {cpu_model()}, threads={args.threads}")
     print(f"baseline: one scipy eigsh(k=100, shift-invert) of the source: {base:.2f} s")
     print(
