@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import scipy.sparse.linalg as spla
 import trimesh
 from conftest import bumpy_sphere, icosphere
@@ -185,3 +186,72 @@ def test_orientation_test_reads_cells_along_the_surface():
     for c in np.unique(test.cell):
         side = legs[(test.cell == c) & upper]
         assert side.size == 0 or abs(side.sum()) == side.size
+
+
+def test_cell_scores_find_the_region_a_map_turns_over(mirror_shape):
+    """Identity on one side of a plane, the mirror x -> -x on the other."""
+    from scipy.spatial import cKDTree
+
+    V = mirror_shape.V
+    ident = np.arange(len(V))
+    _, mirror = cKDTree(V).query(V * np.array([-1.0, 1.0, 1.0]))
+    region = V[:, 1] > 0.2 * np.abs(V[:, 1]).max()
+    test = OrientationTest(mirror_shape, mirror_shape)
+    assert test.labels.shape == (len(V),)
+    np.testing.assert_array_equal(test.labels[test.query], test.cell)
+    np.testing.assert_allclose(test.cell_scores(test.query), 1.0)
+    np.testing.assert_allclose(test.cell_scores(mirror[test.query]), -1.0, atol=0.05)
+    half = np.where(region, mirror, ident)
+    cs = test.cell_scores(half[test.query])[test.labels]
+    # measured: 6.6 % of the turned-over region and 94 % of the rest score above 0
+    assert np.mean(cs[region] > 0) < 0.15
+    assert np.mean(cs[~region] > 0) > 0.85
+    # the whole-map score is the triples' weighted mean, which the cells split up
+    assert -0.5 < test.score(half[test.query]) < 0.5
+
+
+def test_repair_maps_a_turned_over_region_from_the_rest(figure_pair, figure_source, figure_target):
+    """A true map with one half folded over (mirrored) onto the other; refined plainly,
+    a turned-over region stays (measured: orientation 0.76, error 0.024); refined
+    from the cells that keep the orientation, it is gone (1.00, 0.002)."""
+    from conftest import K_FIGURE
+    from hkmatch import geodesic_error
+    from hkmatch.choice import POOL_REFINE_VERTICES, Candidate, _repair
+    from hkmatch.evaluate import farthest_point_sampling
+    from hkmatch.propagation import Problem
+    from hkmatch.refine import refine_map
+    from scipy.spatial import cKDTree
+
+    src, tgt, truth = figure_source, figure_target, figure_pair.truth
+    V = src.V
+    med = np.median(V[:, 1])
+    R = V.copy()
+    R[:, 1] = 2 * med - R[:, 1]
+    _, fold = cKDTree(V).query(R)
+    initial = np.where(V[:, 1] < med, truth, truth[fold])
+    pb = Problem(src, tgt, K_FIGURE, 16, None)
+    orient = OrientationTest(src, tgt)
+    curv = CurvatureTest(src, tgt, pb.ss)
+    need = np.union1d(orient.query, curv.points)
+    pts = farthest_point_sampling(src, 256)
+
+    def err(m):
+        return float(geodesic_error(tgt, m[pts], truth[pts]).mean())
+
+    kw = dict(k=K_FIGURE, max_vertices=POOL_REFINE_VERTICES, points=need)
+    plain = refine_map(src, tgt, initial, **kw)
+    c = Candidate(0, np.eye(2), plain)
+    c.orientation = c.first_orientation = orient.score(plain[orient.query])
+    c.curvature_error = curv.score(plain)
+    assert c.orientation < 0.9 and err(plain) > 0.015
+    _repair(pb, c, initial, orient, curv, need, 1)
+    assert c.trusted is not None and 0.3 < c.trusted.mean() < 0.95
+    assert c.orientation > 0.95 and c.first_orientation < 0.9
+    assert err(c.refined) < 0.005
+    assert c.curvature_error == pytest.approx(curv.score(c.refined))
+    # a map that already keeps the orientation everywhere is left alone
+    ok = Candidate(1, np.eye(2), truth.copy())
+    ok.orientation = orient.score(truth[orient.query])
+    _repair(pb, ok, truth, orient, curv, need, 1)
+    assert ok.trusted is None
+    np.testing.assert_array_equal(ok.refined, truth)

@@ -197,3 +197,20 @@ def test_permuted_real_mesh_is_recovered(data_dir):
     V2, F2, truth = permuted_copy(src.V, src.F, seed=11)
     m = hkmatch.match(src, Shape(V2, F2), k=K_FIGURE)
     assert np.mean(m.map == truth) >= 0.99
+
+
+@pytest.mark.data
+def test_turned_over_side_is_repaired_on_a_real_pair(data_dir):
+    """SCAPE mesh023 -> mesh071: the right landmark set's map had one side of the upper
+    body turned over (orientation 0.33, below the bar), so a part swap won (0.225).
+    Refined again from the cells it keeps oriented, it wins (measured 0.042)."""
+    from hkmatch.evaluate import score
+
+    meshes = data_dir / "scape" / "meshes"
+    if not (meshes / "mesh023.off").exists():
+        pytest.skip("SCAPE meshes absent")
+    src, tgt = Shape.load(meshes / "mesh023.off"), Shape.load(meshes / "mesh071.off")
+    m = hkmatch.match(src, tgt)
+    truth = np.arange(src.n_vertices)  # SCAPE: one connectivity, the same ids
+    assert score(src, tgt, m.map, truth).mean < 0.06
+    assert m.orientation > 0.8

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 from conftest import K_FIGURE
 from hkmatch.refine import refine_map
+from scipy.spatial import cKDTree
 
 
 def _noisy(shape: hkmatch.Shape, truth: np.ndarray, steps: int, seed: int = 0) -> np.ndarray:
@@ -161,3 +162,53 @@ def test_fit_is_the_weighted_least_squares_map():
         want = np.linalg.lstsq(sw * A[:, :ki], sw * B, rcond=None)[0]
         np.testing.assert_allclose(_fit(A[:, :ki], B, w, True), want, atol=1e-10)
         np.testing.assert_allclose(_fit(A[:, :ki], B, w, False), A[:, :ki].T @ (w[:, None] * B))
+
+
+def test_untrusted_initial_images_are_never_read(figure_pair, figure_source, figure_target):
+    """Only the trusted images inform the first map; the others may be anything."""
+    truth = figure_pair.truth
+    V = figure_source.V
+    med = np.median(V[:, 0])
+    trusted = V[:, 0] < med
+    # the untrusted half folded onto the trusted one: every image there is wrong, and
+    # consistently so (random images would average out of the first fit anyway)
+    R = V.copy()
+    R[:, 0] = 2 * med - R[:, 0]
+    _, fold = cKDTree(V).query(R)
+    folded = np.where(trusted, truth, truth[fold])
+    scrambled = truth.copy()
+    scrambled[~trusted] = np.random.default_rng(3).integers(
+        0, figure_target.n_vertices, int((~trusted).sum())
+    )
+    pts = hkmatch.evaluate.farthest_point_sampling(figure_source, 256)
+    for mv in (None, 600):
+        kw = dict(k=K_FIGURE, max_vertices=mv)
+        a = refine_map(figure_source, figure_target, folded, trusted=trusted, **kw)
+        b = refine_map(figure_source, figure_target, scrambled, trusted=trusted, **kw)
+        np.testing.assert_array_equal(a, b)
+        # measured: 0.044 / 0.065 trusting half, 0.74 / 0.49 reading the fold
+        assert _mean_error(figure_target, a, truth, pts) < 0.1
+        plain = refine_map(figure_source, figure_target, folded, **kw)
+        assert _mean_error(figure_target, plain, truth, pts) > 0.3
+
+
+def test_trusting_every_vertex_is_plain_zoomout(figure_pair, figure_source, figure_target):
+    noisy = _noisy(figure_target, figure_pair.truth, steps=6)
+    everyone = np.ones(figure_source.n_vertices, dtype=bool)
+    np.testing.assert_array_equal(
+        refine_map(figure_source, figure_target, noisy, k=K_FIGURE, trusted=everyone),
+        refine_map(figure_source, figure_target, noisy, k=K_FIGURE),
+    )
+
+
+@pytest.mark.parametrize(
+    "trusted, words",
+    [
+        (np.ones(5, dtype=bool), r"`trusted` must be a boolean array of shape"),
+        ("all", r"`trusted` must be a boolean array"),
+    ],
+)
+def test_trusted_must_be_a_mask(figure_source, figure_target, trusted, words):
+    ident = np.arange(figure_source.n_vertices)
+    with pytest.raises(hkmatch.InputError, match=words):
+        refine_map(figure_source, figure_target, ident, k=K_FIGURE, trusted=trusted)

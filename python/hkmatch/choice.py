@@ -13,6 +13,15 @@ kernel at the resolved scales does not see:
   integral over the source (the same at every resolution); a front/back-turned
   body preserves orientation but not that.
 
+A candidate whose orientation score falls below the bar the choice sets (a
+fraction ``ORIENTATION_BAR`` of the pool's best) is often right but for one region
+its refinement turned over: ZoomOut keeps whatever its first, coarsest functional
+map decided there.  Such a candidate is refined once more with that first map
+fitted only on the cells of the orientation test that preserve the orientation
+(:func:`_repair`); it keeps the new map when that scores better, and the final
+refinement then trusts the same cells.  The bar stays where the unrepaired pool put
+it, so a repair can only let a candidate in, never push another out.
+
 Beside the landmark sets the pool holds one landmark-free candidate: the
 orientation-aware functional map that carries the shapes' wave kernel signatures
 (:func:`hkmatch.fmap.wave_kernel_signature`) onto each other.  It fails in other
@@ -153,6 +162,7 @@ class OrientationTest:
         # parts touch (a hand on a thigh), a cell or a triple across the contact would
         # compare unrelated surfaces
         cell = _geodesic_cells(src, centres)
+        self.labels = cell
         label = cell[ids]
         order = np.random.default_rng(0).permutation(len(ids))
         order = order[np.argsort(label[order], kind="stable")]
@@ -188,6 +198,14 @@ class OrientationTest:
         t = self._signed(self.Vt, self.Nt, image)
         den = float(np.sum(np.abs(self.src_sign) * np.abs(t)))
         return float(np.sum(self.src_sign * t) / den) if den > 0 else 0.0
+
+    def cell_scores(self, image: np.ndarray) -> np.ndarray:
+        """Orientation consistency in [-1, 1] of every cell (over the triples it centres)."""
+        prod = self.src_sign * self._signed(self.Vt, self.Nt, image)
+        nc = len(self.counts)
+        num = np.bincount(self.x, weights=prod, minlength=nc)
+        den = np.bincount(self.x, weights=np.abs(prod), minlength=nc)
+        return np.divide(num, den, out=np.zeros(nc), where=den > 0)
 
 
 def curvature_time(spectrum: Spectrum) -> float:
@@ -287,6 +305,10 @@ class Candidate:
         self.orientation = 0.0
         self.curvature_error = 0.0
         self.energy = float("inf")
+        #: the orientation score before a repair (see evaluate_pool), else orientation
+        self.first_orientation = 0.0
+        #: source vertices whose initial images the refinements fit first (None: all)
+        self.trusted: np.ndarray | None = None
 
     @property
     def from_landmarks(self) -> bool:
@@ -328,21 +350,68 @@ def evaluate_pool(
         wt = fmap.wave_kernel_signature(pb.ts)
         C = fmap.fit_descriptors(pb.src, pb.tgt, pb.ss, pb.ts, ws, wt, orientation=orientation)
         fits.append((-1, C))
-    out = []
+    out, initials = [], []
     for r, C in fits:
+        initials.append(pointwise(pb, C, rows))
         ref = refine_map(
             pb.src,
             pb.tgt,
-            pointwise(pb, C, rows),
+            initials[-1],
             k=pb.ss.k,
             max_vertices=POOL_REFINE_VERTICES,
             points=need,
         )
         c = Candidate(r, C, ref)
-        c.orientation = orient.score(ref[orient.query])
+        c.orientation = c.first_orientation = orient.score(ref[orient.query])
         c.curvature_error = curv.score(ref)
         out.append(c)
+    if orientation:
+        # a candidate the choice would reject for its orientation gets a second chance:
+        # refined again from the regions where it does preserve the orientation
+        top = max(orientation * c.orientation for c in out)
+        for c, initial in zip(out, initials):
+            if 0 < orientation * c.orientation < ORIENTATION_BAR * top:
+                _repair(pb, c, initial, orient, curv, need, orientation)
     return out
+
+
+def _repair(
+    pb: Problem,
+    c: Candidate,
+    initial: np.ndarray,
+    orient: OrientationTest,
+    curv: CurvatureTest,
+    need: np.ndarray,
+    sign: int,
+) -> None:
+    """Refine ``c`` again, its first functional map fitted where it keeps the orientation.
+
+    ZoomOut keeps whatever a map's first functional map decides, so a map that turned
+    one region over (an arm, a side of the torso) keeps it turned over.  The cells of
+    the orientation test that agree with ``sign`` (:meth:`OrientationTest.cell_scores`)
+    are trusted: the first, coarsest functional map is fitted to ``initial`` on them
+    only (:func:`hkmatch.refine.refine_map`'s ``trusted``), which maps the turned-over
+    region from the rest of the body.  The candidate takes the new map, its scores and
+    the trusted vertices (which the final refinement then trusts too) when its
+    orientation score improved; otherwise it is left as it was.
+    """
+    cells = sign * orient.cell_scores(c.refined[orient.query])
+    trusted = cells[orient.labels] > 0
+    if trusted.all():
+        return
+    ref = refine_map(
+        pb.src,
+        pb.tgt,
+        initial,
+        k=pb.ss.k,
+        max_vertices=POOL_REFINE_VERTICES,
+        points=need,
+        trusted=trusted,
+    )
+    score = orient.score(ref[orient.query])
+    if sign * score > sign * c.orientation:
+        c.refined, c.orientation, c.trusted = ref, score, trusted
+        c.curvature_error = curv.score(ref)
 
 
 def _quality(cands: list[Candidate]) -> np.ndarray:
@@ -391,8 +460,9 @@ def choose(
         evaluated = [c for c, f in zip(evaluated, same) if f < 0.5] or evaluated
     if resolve_flips:
         # keep the candidates whose orientation agrees with the fit's sign, at
-        # least ORIENTATION_BAR of the best agreement (part swaps score near 0)
-        top = max(sign * c.orientation for c in evaluated)
+        # least ORIENTATION_BAR of the best agreement (part swaps score near 0); the
+        # bar is set before the repairs, which raise only candidates below it
+        top = max(sign * c.first_orientation for c in evaluated)
         agree = [
             c
             for c in evaluated

@@ -287,8 +287,11 @@ def match(
        what the spectrum resolves).  Among the orientation-preserving ones
        (score > 0 and at least 0.7 of the pool's best, or at least half of it
        with less than half the curvature error of those) the lowest curvature
-       error wins.  Without ``resolve_flips`` there is no orientation term and
-       the lowest ``E`` wins.
+       error wins.  A candidate below that bar is first refined once more with
+       its coarsest functional map fitted only on the cells whose orientation it
+       preserves (a region it turned over is then mapped from the rest of the
+       body), and keeps that map when it scores better.  Without
+       ``resolve_flips`` there is no orientation term and the lowest ``E`` wins.
     7. Propagation (:mod:`hkmatch.propagation`): the winner's vertex map
        (``distance`` is its L∞ residual in the heat-kernel-map space of its
        landmarks, with the HKS block when ``hks``).
@@ -297,8 +300,9 @@ def match(
        eigenpairs (the map back is recovered from ``Cᵀ`` and ``C`` fitted to
        both directions), iterated on
        ``refine_vertices`` farthest-point samples of each shape and extended to
-       all vertices at the end.  ``distance`` and ``orientation`` then describe
-       the refined map.
+       all vertices at the end (a repaired candidate's first functional map
+       fitted on the cells it was repaired from).  ``distance`` and
+       ``orientation`` then describe the refined map.
 
     With ``landmarks=[(p, q), ...]`` steps 3-6 are skipped and the map is
     propagated from the given pairs: every source vertex takes its nearest
@@ -408,7 +412,10 @@ def _match(
                 )
     if opt.refine:
         with prog.stage("refinement"):
-            full_map = refine_map(src, tgt, full_map, k=opt.k, max_vertices=opt.refine_vertices)
+            trusted = ch.best.trusted if lm_user is None else None
+            full_map = refine_map(
+                src, tgt, full_map, k=opt.k, max_vertices=opt.refine_vertices, trusted=trusted
+            )
             if sample is not None:
                 chosen, energy = _implied(pb, chosen, full_map, sample, threads)
             full_dist[pb.s_ids] = residuals(pb, chosen, bool(opt.hks), full_map[pb.s_ids], threads)

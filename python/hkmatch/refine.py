@@ -208,6 +208,7 @@ def refine_map(
     max_vertices: int | None = None,
     points: Any = None,
     bidirectional: bool = True,
+    trusted: Any = None,
 ) -> np.ndarray:
     """Refine a vertex map between near-isometric shapes with ZoomOut.
 
@@ -241,6 +242,13 @@ def refine_map(
     bidirectional : bool
         Also recover the map back in every iteration and fit ``C`` to both
         directions (default; see the module docs).  False: plain ZoomOut.
+    trusted : (n_source,) bool, optional
+        The source vertices whose initial images the first (coarsest) functional
+        map is fitted to, by least squares on them; the images of the others are
+        never read (every later iteration reads only the maps the previous one
+        recovered).  Default: all.  :mod:`hkmatch.choice` passes the regions where
+        a map preserves the orientation, so that a limb or a side the initial map
+        turned over is mapped from the rest of the body.
 
     Returns
     -------
@@ -301,6 +309,16 @@ def refine_map(
         raise InputError(f"`k0` ({k0}) must not exceed `k` ({k})")
     if max_vertices is not None:
         max_vertices = _int_arg(max_vertices, "max_vertices", k)
+    trust = None
+    if trusted is not None:
+        trust = np.asarray(trusted)
+        if trust.dtype != bool or trust.shape != (n_s,):
+            raise InputError(
+                f"`trusted` must be a boolean array of shape ({n_s},), got {trust.dtype} "
+                f"{trust.shape}"
+            )
+        if trust.all():
+            trust = None
 
     phi_s = source.spectrum(k).evecs
     phi_t = target.spectrum(k).evecs
@@ -343,7 +361,14 @@ def refine_map(
                 serial.close()
             # only pairs that land on referenced target vertices inform C
             ok = target.referenced[T]
-            C = _fit(phi_s[sample[ok], :ki], phi_t[T[ok], :ki], w[ok], subsampled)
+            partial = subsampled
+            if it == 0 and trust is not None:
+                # a part of the samples: a least-squares fit on them, not the quadrature
+                # (unless too few of them are left to determine the kᵢ x kᵢ map)
+                part = ok & trust[sample]
+                if np.count_nonzero(part) >= 2 * ki:
+                    ok, partial = part, True
+            C = _fit(phi_s[sample[ok], :ki], phi_t[T[ok], :ki], w[ok], partial)
             if it == 0 and orthogonal_init:
                 U, _, Vt = np.linalg.svd(C)
                 C = U @ Vt
