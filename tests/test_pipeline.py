@@ -200,16 +200,19 @@ def test_permuted_real_mesh_is_recovered(data_dir):
 
 
 @pytest.mark.data
-def test_turned_over_side_is_repaired_on_a_real_pair(data_dir):
-    """SCAPE mesh023 -> mesh071: the right landmark set's map had one side of the upper
-    body turned over (orientation 0.33, below the bar), so a part swap won (0.225).
-    Refined again from the cells it keeps oriented, it wins (measured 0.042)."""
+@pytest.mark.parametrize("pair", ["mesh023:mesh071", "mesh033:mesh064"])
+def test_turned_over_region_is_repaired_on_real_pairs(data_dir, pair):
+    """SCAPE pairs whose right landmark set's map had a region turned over, below the
+    orientation bar, so that a part swap won (0.225 and 0.355).  mesh023 -> mesh071:
+    one side of the upper body (orientation 0.33), one repair; mesh033 -> mesh064:
+    about half the cells (0.17), two repairs.  Measured after: 0.042 and 0.046."""
     from hkmatch.evaluate import score
 
     meshes = data_dir / "scape" / "meshes"
-    if not (meshes / "mesh023.off").exists():
+    a, b = pair.split(":")
+    if not (meshes / f"{a}.off").exists():
         pytest.skip("SCAPE meshes absent")
-    src, tgt = Shape.load(meshes / "mesh023.off"), Shape.load(meshes / "mesh071.off")
+    src, tgt = Shape.load(meshes / f"{a}.off"), Shape.load(meshes / f"{b}.off")
     m = hkmatch.match(src, tgt)
     truth = np.arange(src.n_vertices)  # SCAPE: one connectivity, the same ids
     assert score(src, tgt, m.map, truth).mean < 0.06

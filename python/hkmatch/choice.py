@@ -16,10 +16,11 @@ kernel at the resolved scales does not see:
 A candidate whose orientation score falls below the bar the choice sets (a
 fraction ``ORIENTATION_BAR`` of the pool's best) is often right but for one region
 its refinement turned over: ZoomOut keeps whatever its first, coarsest functional
-map decided there.  Such a candidate is refined once more with that first map
+map decided there.  Such a candidate is refined again with that first map
 fitted only on the cells of the orientation test that preserve the orientation
-(:func:`_repair`); it keeps the new map when that scores better, and the final
-refinement then trusts the same cells.  The bar stays where the unrepaired pool put
+(:func:`_repair`), up to ``REPAIR_ROUNDS`` times, each round from the cells the
+previous one left oriented; it keeps the new map while that scores better, and
+the final refinement then trusts the same cells.  The bar stays where the unrepaired pool put
 it, so a repair can only let a candidate in, never push another out.
 
 Beside the landmark sets the pool holds one landmark-free candidate: the
@@ -67,6 +68,9 @@ ORIENTATION_BAR = 0.7
 #: times the best of those above the bar
 ORIENTATION_FLOOR = 0.5
 CURVATURE_OVERRIDE = 0.5
+#: most repairs of a candidate below the orientation bar (each from the cells the
+#: previous one left oriented; they stop as soon as one does not improve the score)
+REPAIR_ROUNDS = 3
 #: relative curvature error below which two solutions count as equally good
 QUALITY_RESOLUTION = 0.05
 #: diffusion time of the compared curvature, in units of 1 / λ_k (see curvature_time)
@@ -371,7 +375,9 @@ def evaluate_pool(
         top = max(orientation * c.orientation for c in out)
         for c, initial in zip(out, initials):
             if 0 < orientation * c.orientation < ORIENTATION_BAR * top:
-                _repair(pb, c, initial, orient, curv, need, orientation)
+                for _ in range(REPAIR_ROUNDS):
+                    if not _repair(pb, c, initial, orient, curv, need, orientation):
+                        break
     return out
 
 
@@ -383,7 +389,7 @@ def _repair(
     curv: CurvatureTest,
     need: np.ndarray,
     sign: int,
-) -> None:
+) -> bool:
     """Refine ``c`` again, its first functional map fitted where it keeps the orientation.
 
     ZoomOut keeps whatever a map's first functional map decides, so a map that turned
@@ -393,12 +399,14 @@ def _repair(
     only (:func:`hkmatch.refine.refine_map`'s ``trusted``), which maps the turned-over
     region from the rest of the body.  The candidate takes the new map, its scores and
     the trusted vertices (which the final refinement then trusts too) when its
-    orientation score improved; otherwise it is left as it was.
+    orientation score improved, and the result says whether it did; otherwise it is
+    left as it was.  A repaired map trusts more cells, so a second round can
+    repair what the first could not (a region that was half of the body).
     """
     cells = sign * orient.cell_scores(c.refined[orient.query])
     trusted = cells[orient.labels] > 0
     if trusted.all():
-        return
+        return False
     ref = refine_map(
         pb.src,
         pb.tgt,
@@ -409,9 +417,11 @@ def _repair(
         trusted=trusted,
     )
     score = orient.score(ref[orient.query])
-    if sign * score > sign * c.orientation:
-        c.refined, c.orientation, c.trusted = ref, score, trusted
-        c.curvature_error = curv.score(ref)
+    if sign * score <= sign * c.orientation:
+        return False
+    c.refined, c.orientation, c.trusted = ref, score, trusted
+    c.curvature_error = curv.score(ref)
+    return True
 
 
 def _quality(cands: list[Candidate]) -> np.ndarray:

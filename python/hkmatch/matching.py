@@ -287,10 +287,10 @@ def match(
        what the spectrum resolves).  Among the orientation-preserving ones
        (score > 0 and at least 0.7 of the pool's best, or at least half of it
        with less than half the curvature error of those) the lowest curvature
-       error wins.  A candidate below that bar is first refined once more with
+       error wins.  A candidate below that bar is first refined again with
        its coarsest functional map fitted only on the cells whose orientation it
        preserves (a region it turned over is then mapped from the rest of the
-       body), and keeps that map when it scores better.  Without
+       body), up to 3 rounds, and keeps the new map while it scores better.  Without
        ``resolve_flips`` there is no orientation term and the lowest ``E`` wins.
     7. Propagation (:mod:`hkmatch.propagation`): the winner's vertex map
        (``distance`` is its L∞ residual in the heat-kernel-map space of its
