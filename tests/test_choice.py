@@ -244,7 +244,7 @@ def test_repair_maps_a_turned_over_region_from_the_rest(figure_pair, figure_sour
     c.orientation = c.first_orientation = orient.score(plain[orient.query])
     c.curvature_error = curv.score(plain)
     assert c.orientation < 0.9 and err(plain) > 0.015
-    _repair(pb, c, initial, orient, curv, need, 1)
+    assert _repair(pb, c, initial, orient, curv, need, 1) is True
     assert c.trusted is not None and 0.3 < c.trusted.mean() < 0.95
     assert c.orientation > 0.95 and c.first_orientation < 0.9
     assert err(c.refined) < 0.005
@@ -252,6 +252,6 @@ def test_repair_maps_a_turned_over_region_from_the_rest(figure_pair, figure_sour
     # a map that already keeps the orientation everywhere is left alone
     ok = Candidate(1, np.eye(2), truth.copy())
     ok.orientation = orient.score(truth[orient.query])
-    _repair(pb, ok, truth, orient, curv, need, 1)
+    assert _repair(pb, ok, truth, orient, curv, need, 1) is False
     assert ok.trusted is None
     np.testing.assert_array_equal(ok.refined, truth)
