@@ -255,3 +255,40 @@ def test_repair_maps_a_turned_over_region_from_the_rest(figure_pair, figure_sour
     assert _repair(pb, ok, truth, orient, curv, need, 1) is False
     assert ok.trusted is None
     np.testing.assert_array_equal(ok.refined, truth)
+
+
+def test_a_repair_cannot_raise_the_bar(monkeypatch):
+    """The orientation bar comes from the unrepaired pool (measured on SCAPE mesh059 ->
+    mesh052: a repaired part swap raised the best score from 0.19 to 0.22 and, with
+    the bar at 0.7 of that, pushed the right map, at 0.14, out of the choice)."""
+    from types import SimpleNamespace
+
+    import hkmatch.choice as ch
+
+    n = 40
+    orient = SimpleNamespace(query=np.arange(n))
+    rng = np.random.default_rng(0)
+    V = rng.standard_normal((n, 3))
+    pb = SimpleNamespace(tgt=SimpleNamespace(V_normalized=V))
+
+    def cand(index, first, now, curvature, image):
+        c = ch.Candidate(index, np.eye(2), image)
+        c.first_orientation, c.orientation, c.curvature_error = first, now, curvature
+        return c
+
+    right = cand(0, 0.14, 0.14, 0.38, np.arange(n))
+    repaired = cand(1, 0.10, 0.22, 0.49, np.roll(np.arange(n), 7))
+    other = cand(2, 0.19, 0.19, 0.65, np.roll(np.arange(n), 19))
+    monkeypatch.setattr(ch, "evaluate_pool", lambda *a, **k: [right, repaired, other])
+    energies = np.array([1.0, 2.0, 3.0])
+    got = ch.choose(
+        pb, None, energies, [0, 1, 2], orient, resolve_flips=True, exclude_identity=False
+    )
+    assert got.best is right
+    # were the bar set from the repaired scores, the right map would be out
+    for c in (right, repaired, other):
+        c.first_orientation = c.orientation
+    got = ch.choose(
+        pb, None, energies, [0, 1, 2], orient, resolve_flips=True, exclude_identity=False
+    )
+    assert got.best is repaired
