@@ -20,8 +20,9 @@ map decided there.  Such a candidate is refined again with that first map
 fitted only on the cells of the orientation test that preserve the orientation
 (:func:`_repair`), up to ``REPAIR_ROUNDS`` times, each round from the cells the
 previous one left oriented; it keeps the new map while that scores better, and
-the final refinement then trusts the same cells.  The bar stays where the unrepaired pool put
-it, so a repair can only let a candidate in, never push another out.
+the final refinement then trusts the same cells.  The bar stays where the
+unrepaired pool put it, so a repair can only let a candidate in, never push
+another out.
 
 Beside the landmark sets the pool holds one landmark-free candidate: the
 orientation-aware functional map that carries the shapes' wave kernel signatures
