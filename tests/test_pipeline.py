@@ -217,3 +217,19 @@ def test_turned_over_region_is_repaired_on_real_pairs(data_dir, pair):
     truth = np.arange(src.n_vertices)  # SCAPE: one connectivity, the same ids
     assert score(src, tgt, m.map, truth).mean < 0.06
     assert m.orientation > 0.8
+
+
+@pytest.mark.data
+def test_final_refinement_that_loses_the_orientation_is_run_again(data_dir):
+    """tosca_r cat4 -> cat6: the winner's coarse map scores 0.73, its final refinement
+    0.21 (error 0.128); run again from the cells the coarse map keeps oriented, 0.096."""
+    from hkmatch.evaluate import score
+    from hkmatch.groundtruth import load_benchmark
+
+    if not (data_dir / "tosca_r" / "pairs.tsv").exists():
+        pytest.skip("tosca_r absent")
+    bm = load_benchmark(data_dir / "tosca_r")
+    src, tgt = Shape.load(bm.mesh_path("cat4")), Shape.load(bm.mesh_path("cat6"))
+    gt = bm.ground_truth("cat4", "cat6", n_source=src.n_vertices, n_target=tgt.n_vertices)
+    m = hkmatch.match(src, tgt)
+    assert score(src, tgt, m.map, gt).mean < 0.11

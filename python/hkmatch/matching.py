@@ -26,7 +26,7 @@ import numpy as np
 
 from ._threads import check as _check_threads
 from ._threads import limit as _limit_threads
-from .choice import OrientationTest, choose
+from .choice import ORIENTATION_BAR, OrientationTest, choose
 from .heat import _check_ids, _check_times
 from .propagation import Problem, pointwise, residuals
 from .refine import read_rows, refine_map
@@ -301,8 +301,11 @@ def match(
        both directions), iterated on
        ``refine_vertices`` farthest-point samples of each shape and extended to
        all vertices at the end (a repaired candidate's first functional map
-       fitted on the cells it was repaired from).  ``distance`` and
-       ``orientation`` then describe the refined map.
+       fitted on the cells it was repaired from).  When the refined map keeps
+       less than 0.7 of the orientation score of the winner's coarse map, the
+       refinement is run again with its first functional map fitted on the
+       cells the coarse map keeps oriented, and the better-oriented map is kept.
+       ``distance`` and ``orientation`` then describe the refined map.
 
     With ``landmarks=[(p, q), ...]`` steps 3-6 are skipped and the map is
     propagated from the given pairs: every source vertex takes its nearest
@@ -413,9 +416,12 @@ def _match(
     if opt.refine:
         with prog.stage("refinement"):
             trusted = ch.best.trusted if lm_user is None else None
+            initial = full_map
             full_map = refine_map(
-                src, tgt, full_map, k=opt.k, max_vertices=opt.refine_vertices, trusted=trusted
+                src, tgt, initial, k=opt.k, max_vertices=opt.refine_vertices, trusted=trusted
             )
+            if lm_user is None and opt.resolve_flips and trusted is None:
+                full_map = _kept_oriented(src, tgt, initial, full_map, ch.best, orient, opt)
             if sample is not None:
                 chosen, energy = _implied(pb, chosen, full_map, sample, threads)
             full_dist[pb.s_ids] = residuals(pb, chosen, bool(opt.hks), full_map[pb.s_ids], threads)
@@ -437,6 +443,40 @@ def _match(
         params=opt.params(len(pb.times), not auto),
         origin=origin,
     )
+
+
+def _kept_oriented(
+    src: Any,
+    tgt: Any,
+    initial: np.ndarray,
+    refined: np.ndarray,
+    best: Any,
+    orient: OrientationTest,
+    opt: MatchOptions,
+) -> np.ndarray:
+    """The final refinement, or a second one when it lost the chosen candidate's orientation.
+
+    When the refined map's orientation score falls below ``ORIENTATION_BAR`` of the
+    chosen candidate's coarse map, ZoomOut on the finer samples has turned a region
+    over that the coarse map had right; it is run again with its first functional
+    map fitted on the cells the coarse map keeps oriented, and the map that scores
+    better is kept (measured: tosca_r cat4 -> cat6, 0.73 coarse, 0.21 refined, error
+    0.128 -> 0.096; no other map of the four sets triggers it).
+    """
+    sign = -1 if opt.exclude_identity else 1
+    got = sign * orient.score(refined[orient.query])
+    if got >= ORIENTATION_BAR * sign * best.orientation:
+        return refined
+    cells = sign * orient.cell_scores(best.refined[orient.query])
+    again = refine_map(
+        src,
+        tgt,
+        initial,
+        k=opt.k,
+        max_vertices=opt.refine_vertices,
+        trusted=cells[orient.labels] > 0,
+    )
+    return again if sign * orient.score(again[orient.query]) > got else refined
 
 
 def _implied(
