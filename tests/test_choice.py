@@ -206,6 +206,8 @@ def test_cell_scores_find_the_region_a_map_turns_over(mirror_shape):
     # measured: 6.6 % of the turned-over region and 94 % of the rest score above 0
     assert np.mean(cs[region] > 0) < 0.15
     assert np.mean(cs[~region] > 0) > 0.85
+    np.testing.assert_array_equal(test.oriented(half), cs > 0)
+    np.testing.assert_array_equal(test.oriented(half, -1), cs < 0)
     # the whole-map score is the triples' weighted mean, which the cells split up
     assert -0.5 < test.score(half[test.query]) < 0.5
 

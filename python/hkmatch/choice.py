@@ -204,6 +204,13 @@ class OrientationTest:
         den = float(np.sum(np.abs(self.src_sign) * np.abs(t)))
         return float(np.sum(self.src_sign * t) / den) if den > 0 else 0.0
 
+    def oriented(self, image: np.ndarray, sign: int = 1) -> np.ndarray:
+        """``(n_source,)`` bool: the vertices of the cells whose orientation agrees with ``sign``.
+
+        ``image`` is a vertex map indexed by source vertex id (read on ``query``).
+        """
+        return (sign * self.cell_scores(image[self.query]))[self.labels] > 0
+
     def cell_scores(self, image: np.ndarray) -> np.ndarray:
         """Orientation consistency in [-1, 1] of every cell (over the triples it centres)."""
         prod = self.src_sign * self._signed(self.Vt, self.Nt, image)
@@ -395,7 +402,7 @@ def _repair(
 
     ZoomOut keeps whatever a map's first functional map decides, so a map that turned
     one region over (an arm, a side of the torso) keeps it turned over.  The cells of
-    the orientation test that agree with ``sign`` (:meth:`OrientationTest.cell_scores`)
+    the orientation test that agree with ``sign`` (:meth:`OrientationTest.oriented`)
     are trusted: the first, coarsest functional map is fitted to ``initial`` on them
     only (:func:`hkmatch.refine.refine_map`'s ``trusted``), which maps the turned-over
     region from the rest of the body.  The candidate takes the new map, its scores and
@@ -404,8 +411,7 @@ def _repair(
     left as it was.  A repaired map trusts more cells, so a second round can
     repair what the first could not (a region that was half of the body).
     """
-    cells = sign * orient.cell_scores(c.refined[orient.query])
-    trusted = cells[orient.labels] > 0
+    trusted = orient.oriented(c.refined, sign)
     if trusted.all():
         return False
     ref = refine_map(
@@ -437,11 +443,16 @@ def _quality(cands: list[Candidate]) -> np.ndarray:
 
 @dataclass(frozen=True)
 class Choice:
-    """The chosen candidate, how clearly it won, and the orientation of every one scored."""
+    """The chosen candidate, how clearly it won, and the orientation of every one scored.
+
+    ``sign``: the orientation the choice preferred (+1 preserving, -1 reversing for
+    :func:`hkmatch.symmetry`, 0 without ``resolve_flips``).
+    """
 
     best: Candidate
     runner_up_ratio: float
     evaluated: list[Candidate]
+    sign: int
 
 
 def choose(
@@ -509,4 +520,4 @@ def choose(
         if sep > DIFFERENT_SOLUTION:
             ratio = float(qv / qual[0]) if qual[0] > 0 else float("nan")
             break
-    return Choice(best=best, runner_up_ratio=ratio, evaluated=evaluated)
+    return Choice(best=best, runner_up_ratio=ratio, evaluated=evaluated, sign=sign)

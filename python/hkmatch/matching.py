@@ -26,12 +26,12 @@ import numpy as np
 
 from ._threads import check as _check_threads
 from ._threads import limit as _limit_threads
-from .choice import ORIENTATION_BAR, OrientationTest, choose
+from .choice import ORIENTATION_BAR, Choice, OrientationTest, choose
 from .heat import _check_ids, _check_times
 from .propagation import Problem, pointwise, residuals
 from .refine import read_rows, refine_map
 from .search import CANDIDATE_DTYPE, search, solution_dtype
-from .shape import InputError, as_shape
+from .shape import InputError, Shape, as_shape
 
 __all__ = ["Match", "MatchOptions", "match", "symmetry"]
 
@@ -420,8 +420,8 @@ def _match(
             full_map = refine_map(
                 src, tgt, initial, k=opt.k, max_vertices=opt.refine_vertices, trusted=trusted
             )
-            if lm_user is None and opt.resolve_flips and trusted is None:
-                full_map = _kept_oriented(src, tgt, initial, full_map, ch.best, orient, opt)
+            if lm_user is None and ch.sign and trusted is None:
+                full_map = _kept_oriented(src, tgt, initial, full_map, ch, orient, opt)
             if sample is not None:
                 chosen, energy = _implied(pb, chosen, full_map, sample, threads)
             full_dist[pb.s_ids] = residuals(pb, chosen, bool(opt.hks), full_map[pb.s_ids], threads)
@@ -446,11 +446,11 @@ def _match(
 
 
 def _kept_oriented(
-    src: Any,
-    tgt: Any,
+    src: Shape,
+    tgt: Shape,
     initial: np.ndarray,
     refined: np.ndarray,
-    best: Any,
+    ch: Choice,
     orient: OrientationTest,
     opt: MatchOptions,
 ) -> np.ndarray:
@@ -463,18 +463,17 @@ def _kept_oriented(
     better is kept (measured: tosca_r cat4 -> cat6, 0.73 coarse, 0.21 refined, error
     0.128 -> 0.096; no other map of the four sets triggers it).
     """
-    sign = -1 if opt.exclude_identity else 1
+    sign, best = ch.sign, ch.best
     got = sign * orient.score(refined[orient.query])
     if got >= ORIENTATION_BAR * sign * best.orientation:
         return refined
-    cells = sign * orient.cell_scores(best.refined[orient.query])
     again = refine_map(
         src,
         tgt,
         initial,
         k=opt.k,
         max_vertices=opt.refine_vertices,
-        trusted=cells[orient.labels] > 0,
+        trusted=orient.oriented(best.refined, sign),
     )
     return again if sign * orient.score(again[orient.query]) > got else refined
 
