@@ -68,6 +68,23 @@ def permuted_copy(V: np.ndarray, F: np.ndarray, seed: int = 1):
     return V2, np.ascontiguousarray(F2), truth
 
 
+def folded_map(V: np.ndarray, truth: np.ndarray, axis: int):
+    """A true map with one half folded over: ``(map, kept)``.
+
+    Vertices with ``V[:, axis]`` below its median keep ``truth`` (``kept``); the others
+    take the image of their mirror across that median plane, a locally
+    orientation-reversing, consistently wrong map.
+    """
+    from scipy.spatial import cKDTree
+
+    med = np.median(V[:, axis])
+    kept = V[:, axis] < med
+    R = V.copy()
+    R[:, axis] = 2 * med - R[:, axis]
+    _, fold = cKDTree(V).query(R)
+    return np.where(kept, truth, truth[fold]), kept
+
+
 def random_rotation(seed: int = 0) -> np.ndarray:
     """A proper rotation matrix (det +1)."""
     q, r = np.linalg.qr(np.random.default_rng(seed).standard_normal((3, 3)))

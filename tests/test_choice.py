@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import scipy.sparse.linalg as spla
 import trimesh
-from conftest import bumpy_sphere, icosphere
+from conftest import bumpy_sphere, folded_map, icosphere
 from hkmatch import Shape
 from hkmatch.choice import (
     CURVATURE_TIME,
@@ -222,15 +222,9 @@ def test_repair_maps_a_turned_over_region_from_the_rest(figure_pair, figure_sour
     from hkmatch.evaluate import farthest_point_sampling
     from hkmatch.propagation import Problem
     from hkmatch.refine import refine_map
-    from scipy.spatial import cKDTree
 
     src, tgt, truth = figure_source, figure_target, figure_pair.truth
-    V = src.V
-    med = np.median(V[:, 1])
-    R = V.copy()
-    R[:, 1] = 2 * med - R[:, 1]
-    _, fold = cKDTree(V).query(R)
-    initial = np.where(V[:, 1] < med, truth, truth[fold])
+    initial, _ = folded_map(src.V, truth, 1)
     pb = Problem(src, tgt, K_FIGURE, 16, None)
     orient = OrientationTest(src, tgt)
     curv = CurvatureTest(src, tgt, pb.ss)

@@ -5,9 +5,8 @@ from __future__ import annotations
 import hkmatch
 import numpy as np
 import pytest
-from conftest import K_FIGURE
+from conftest import K_FIGURE, folded_map
 from hkmatch.refine import refine_map
-from scipy.spatial import cKDTree
 
 
 def _noisy(shape: hkmatch.Shape, truth: np.ndarray, steps: int, seed: int = 0) -> np.ndarray:
@@ -167,15 +166,9 @@ def test_fit_is_the_weighted_least_squares_map():
 def test_untrusted_initial_images_are_never_read(figure_pair, figure_source, figure_target):
     """Only the trusted images inform the first map; the others may be anything."""
     truth = figure_pair.truth
-    V = figure_source.V
-    med = np.median(V[:, 0])
-    trusted = V[:, 0] < med
     # the untrusted half folded onto the trusted one: every image there is wrong, and
     # consistently so (random images would average out of the first fit anyway)
-    R = V.copy()
-    R[:, 0] = 2 * med - R[:, 0]
-    _, fold = cKDTree(V).query(R)
-    folded = np.where(trusted, truth, truth[fold])
+    folded, trusted = folded_map(figure_source.V, truth, 0)
     scrambled = truth.copy()
     scrambled[~trusted] = np.random.default_rng(3).integers(
         0, figure_target.n_vertices, int((~trusted).sum())
