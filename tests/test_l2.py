@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hkmatch import _core
-from hkmatch.refine import _descend, _nearest, _neighbours
+from hkmatch import _core, refine
+from hkmatch.refine import _descend, _nearest, _neighbours, _Rows
 from scipy.spatial import cKDTree
 
 
@@ -64,6 +64,87 @@ def test_l2_rejects_bad_input():
     with pytest.raises(ValueError, match="`threads` must be None or an integer >= 1, got 0"):
         _core.l2_nearest(x, x, threads=0)
     assert _nearest(np.zeros((0, 3)), x).shape == (0,)
+
+
+def _grouped(x: np.ndarray, label: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Row order and group starts of ``x`` for ``labels``."""
+    order = np.argsort(label, kind="stable")
+    starts = np.concatenate([[0], np.cumsum(np.bincount(label))]).astype(np.int64)
+    return order, starts
+
+
+@pytest.mark.parametrize("d", [1, 3, 20, 100])
+def test_grouped_search_is_the_exact_nearest_row_for_any_grouping(d):
+    rng = np.random.default_rng(d)
+    x = rng.standard_normal((3000, d))
+    q = rng.standard_normal((400, d))
+    ref_idx, ref_dist = _brute(q, x)
+    for label in (_core.l2_groups(x, 150), rng.integers(0, 40, 3000), np.zeros(3000, np.int64)):
+        order, starts = _grouped(x, label)
+        for threads in (1, 3):
+            idx, dist = _core.l2_nearest_grouped(q, x[order], starts, threads=threads)
+            np.testing.assert_array_equal(order[idx], ref_idx)
+            np.testing.assert_allclose(dist, ref_dist, rtol=1e-13)
+
+
+def test_grouped_search_on_spectral_coordinates_and_their_prefixes(figure_source):
+    # the real case: groups built once on k columns serve every prefix of them
+    phi = np.ascontiguousarray(figure_source.spectrum(40).evecs[:, :40])
+    rng = np.random.default_rng(0)
+    q = phi[rng.choice(len(phi), 500, replace=False)] + 1e-3 * rng.standard_normal((500, 40))
+    label = _core.l2_groups(phi, len(phi) // 16)
+    assert label.max() + 1 == len(phi) // 16
+    order, starts = _grouped(phi, label)
+    for ki in (8, 21, 40):
+        data = np.ascontiguousarray(phi[order, :ki])
+        idx, dist = _core.l2_nearest_grouped(np.ascontiguousarray(q[:, :ki]), data, starts)
+        ref_dist, ref_idx = cKDTree(phi[:, :ki]).query(q[:, :ki])
+        np.testing.assert_array_equal(order[idx], ref_idx)
+        np.testing.assert_allclose(dist, ref_dist, rtol=1e-10)
+
+
+def test_grouped_search_ties_go_to_the_lowest_row():
+    rng = np.random.default_rng(1)
+    x = rng.standard_normal((3000, 8))
+    x[[900, 2100, 2999]] = x[17]
+    starts = np.array([0, 1000, 2000, 3000])
+    # rows reversed: the copies are rows 0, 899, 2082 and 2982, in three groups
+    idx, _ = _core.l2_nearest_grouped(x[17:18] + 1e-4, x[::-1].copy(), starts)
+    assert idx.tolist() == [0]
+    idx, _ = _core.l2_nearest_grouped(x[17:18] + 1e-4, x, starts)
+    assert idx.tolist() == [17]
+
+
+def test_grouped_search_rejects_bad_input():
+    x = np.zeros((5, 3))
+    with pytest.raises(ValueError, match=r"`starts` must run from 0 to the number of data rows"):
+        _core.l2_nearest_grouped(x, x, np.array([0, 4]))
+    with pytest.raises(ValueError, match="`starts` must be non-decreasing"):
+        _core.l2_nearest_grouped(x, x, np.array([0, 4, 3, 5]))
+    with pytest.raises(ValueError, match=r"`starts` must be a C-contiguous int64 numpy array"):
+        _core.l2_nearest_grouped(x, x, np.array([0.0, 5.0]))
+    with pytest.raises(ValueError, match="`query` must be finite"):
+        _core.l2_nearest_grouped(np.full((1, 3), np.nan), x, np.array([0, 5]))
+    with pytest.raises(ValueError, match="`groups` must be at least 1, got 0"):
+        _core.l2_groups(x, 0)
+
+
+def test_rows_search_equals_the_blocked_search(figure_source, monkeypatch):
+    # the refinement's searches: groups from GROUPED_FROM rows on, the same answers
+    phi = figure_source.spectrum(50).evecs
+    ids = np.arange(0, figure_source.n_vertices, 2)
+    rng = np.random.default_rng(3)
+    q = phi[rng.choice(figure_source.n_vertices, 300), :30] + 1e-3 * rng.standard_normal((300, 30))
+    monkeypatch.setattr(refine, "GROUPED_FROM", ids.size)
+    rows = _Rows(figure_source, phi, ids, 50)
+    assert rows.ordered is not None and sorted(rows.ordered.tolist()) == ids.tolist()
+    np.testing.assert_array_equal(rows.nearest(q, 30), ids[_nearest(q, phi[ids, :30])])
+    # shape-only: a second search over the same rows reuses the groups
+    assert _Rows(figure_source, phi, ids, 50).ordered is rows.ordered
+    monkeypatch.setattr(refine, "GROUPED_FROM", ids.size + 1)
+    assert _Rows(figure_source, phi, ids, 50).ordered is None
+    plain = _Rows(figure_source, phi, ids, 50)
+    np.testing.assert_array_equal(plain.nearest(q, 30), rows.nearest(q, 30))
 
 
 def _descend_numpy(query, data, nbr, start):

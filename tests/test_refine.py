@@ -6,6 +6,7 @@ import hkmatch
 import numpy as np
 import pytest
 from conftest import K_FIGURE, folded_map
+from hkmatch import refine
 from hkmatch.refine import refine_map
 
 
@@ -129,6 +130,18 @@ def test_bidirectional_matches_its_dense_oracle(figure_pair, figure_source, figu
     ref = _bidirectional_oracle(figure_source, figure_target, noisy, K_FIGURE, 8, 4)
     # float32 products in the fast search may break exact ties differently
     assert np.mean(out == ref) > 0.999
+
+
+def test_grouped_searches_change_no_map(figure_pair, figure_source, figure_target, monkeypatch):
+    # the exact pruned search (from GROUPED_FROM rows on) against the blocked one
+    noisy = _noisy(figure_target, figure_pair.truth, steps=6)
+    maps = []
+    for start in (10**9, 500):
+        monkeypatch.setattr(refine, "GROUPED_FROM", start)
+        maps.append(refine_map(figure_source, figure_target, noisy, k=K_FIGURE))
+        maps.append(refine_map(figure_source, figure_target, noisy, k=K_FIGURE, max_vertices=800))
+    np.testing.assert_array_equal(maps[0], maps[2])
+    np.testing.assert_array_equal(maps[1], maps[3])
 
 
 def test_bidirectional_is_at_least_as_good_on_noisy_maps(figure_pair, figure_source, figure_target):

@@ -17,7 +17,9 @@ __all__ = [
     "csr_matmul",
     "heat_kernel_map",
     "l2_descend",
+    "l2_groups",
     "l2_nearest",
+    "l2_nearest_grouped",
     "landmark_energies",
     "linf_nearest",
     "orientation_operators",
@@ -48,6 +50,24 @@ def l2_nearest(
 
     Returns ``(index (n,) int64, distance (n,) float64)``; ties go to the lowest index
     (exact up to near-ties within single-precision rounding of more than four rows).
+    """
+
+def l2_groups(
+    data: NDArray[np.float64],
+    groups: int,
+) -> NDArray[np.int64]:
+    """Group of every row of ``data`` (m, d): greedy farthest-point centres, nearest centre."""
+
+def l2_nearest_grouped(
+    query: NDArray[np.float64],
+    data: NDArray[np.float64],
+    starts: NDArray[np.int64],
+    threads: int | None = None,
+) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+    """Exact nearest row of ``data`` (m, d; group k is rows ``starts[k]:starts[k+1]``).
+
+    Returns ``(index (n,) int64, distance (n,) float64)``, exact in double precision,
+    ties to the lowest index; groups are skipped by a centroid-radius bound.
     """
 
 def l2_descend(

@@ -122,7 +122,7 @@ def pointwise(pb: Problem, C: np.ndarray, rows: np.ndarray | None = None) -> np.
     each shape; every vertex starts from the image of its nearest sample (in 3-D)
     and descends on the target's edge graph, ``O(n)`` instead of ``O(n_s n_t)``.
     """
-    from .refine import _from_samples, _nearest, _subsample
+    from .refine import _from_samples, _nearest, _Rows, _subsample
 
     kf = C.shape[0]
     full = np.full(pb.src.n_vertices, -1, dtype=np.int64)
@@ -136,8 +136,9 @@ def pointwise(pb: Problem, C: np.ndarray, rows: np.ndarray | None = None) -> np.
         return full
     ss = _subsample(pb.src.V, pb.s_ids, POINTWISE_SAMPLES)
     ts = _subsample(pb.tgt.V, pb.t_ids, POINTWISE_SAMPLES)
-    phi_s = pb.ss.evecs[:, :kf]
-    full[pb.s_ids] = _from_samples(pb.src, pb.tgt, phi_s, phi_t, C, ss, ts, pb.s_ids)
+    # the target samples' groups on the whole spectrum: those of the refinement's samples
+    data = _Rows(pb.tgt, pb.ts.evecs, ts, pb.ts.evecs.shape[1])
+    full[pb.s_ids] = _from_samples(pb.src, pb.tgt, pb.ss.evecs, pb.ts.evecs, C, ss, data, pb.s_ids)
     return full
 
 

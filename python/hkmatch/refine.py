@@ -23,6 +23,9 @@ For large meshes, ``max_vertices`` runs every iteration but the last on that man
 vertices of each shape (spread along a Z-order curve; C is then a weighted least-squares
 fit), and the last step starts every source vertex from the image of its nearest sample
 and descends greedily on the target's edge graph, so no step costs ``n_s x n_t``.
+The searches of the iterations are exact and pruned: from ``GROUPED_FROM`` points
+on, the points are grouped once per shape and a query skips every group whose
+centroid and radius rule it out (:class:`_Rows`).
 
 Measured (SCAPE, 12 pairs, 12.5k vertices, k = 100, defaults k0 = 20, step = 4, one
 BLAS thread on a busy 2-core machine): mean error 0.127 -> 0.081 with every vertex in
@@ -48,6 +51,7 @@ initial map has chosen, right or wrong.
 from __future__ import annotations
 
 import contextlib
+import hashlib
 from typing import Any
 
 import numpy as np
@@ -57,6 +61,13 @@ from . import _core, _threads
 from .shape import InputError, Shape
 
 __all__ = ["refine_map"]
+
+#: Rows per group of the pruned exact search (:class:`_Rows`).
+GROUP_ROWS = 16
+#: Data rows from which the pruned search beats the blocked brute force of
+#: :func:`_nearest` (measured on SCAPE maps: 2.4-3.3x faster at 5000 rows and
+#: k = 20-100, even at 2000, slower at 1000).
+GROUPED_FROM = 2000
 
 
 def _int_arg(value: Any, name: str, lo: int) -> int:
@@ -82,6 +93,48 @@ def _nearest(query: np.ndarray, data: np.ndarray) -> np.ndarray:
         threads=_threads.current(),
     )
     return idx
+
+
+class _Rows:
+    """Nearest-row searches among the rows ``ids`` of one shape's spectral embedding.
+
+    From :data:`GROUPED_FROM` rows on, the rows are cut once into compact groups of
+    about :data:`GROUP_ROWS` in the embedding's first ``k`` columns (the Rust core's
+    ``l2_groups``: greedy farthest-point centres) and every search is the core's
+    ``l2_nearest_grouped``, which reads only the groups whose centroid-radius bound
+    lets them hold the nearest row: exact in double precision, for every prefix of
+    the columns.  The groups are shape-only (built once per shape and row set).
+    Fewer rows: :func:`_nearest`.
+    """
+
+    def __init__(self, shape: Shape, phi: np.ndarray, ids: np.ndarray, k: int) -> None:
+        self.phi, self.ids = phi, ids
+        self.ordered: np.ndarray | None = None
+        if ids.size < GROUPED_FROM:
+            return
+        digest = hashlib.blake2b(ids.tobytes(), digest_size=16).hexdigest()
+        key = f"l2_groups:{k}:{digest}"
+        if key not in shape._derived:
+            rows = np.ascontiguousarray(phi[ids, :k])
+            label = _core.l2_groups(rows, max(1, ids.size // GROUP_ROWS))
+            order = np.argsort(label, kind="stable")
+            starts = np.concatenate([[0], np.cumsum(np.bincount(label))]).astype(np.int64)
+            shape._derived[key] = (ids[order], starts)
+        self.ordered, self.starts = shape._derived[key]
+
+    def nearest(self, query: np.ndarray, ki: int) -> np.ndarray:
+        """The id (in ``ids``) of the row nearest to every row of ``query`` in ``ki`` columns."""
+        if self.ordered is None:
+            return self.ids[_nearest(query, self.phi[self.ids, :ki])]
+        if query.shape[0] == 0:
+            return np.zeros(0, dtype=np.int64)
+        idx, _ = _core.l2_nearest_grouped(
+            np.ascontiguousarray(query, dtype=np.float64),
+            np.ascontiguousarray(self.phi[self.ordered, :ki]),
+            self.starts,
+            threads=_threads.current(),
+        )
+        return self.ordered[idx]  # type: ignore[no-any-return]
 
 
 def _descend(query: np.ndarray, data: np.ndarray, nbr: np.ndarray, start: np.ndarray) -> np.ndarray:
@@ -112,19 +165,20 @@ def _from_samples(
     phi_t: np.ndarray,
     C: np.ndarray,
     sample: np.ndarray,
-    data: np.ndarray,
+    data: _Rows,
     final: np.ndarray,
 ) -> np.ndarray:
     """Images ``argmin_y ‖Φs[x] C − Φt[y]‖₂`` of the source vertices ``final``, in ``O(n)``.
 
-    An exhaustive search maps the source ``sample`` among the target vertices
-    ``data``; every vertex of ``final`` then starts from the image of its nearest
-    sample (in 3-D) and descends on the target's edge graph (:func:`_descend`).
+    An exact search maps the source ``sample`` among the target vertices ``data``;
+    every vertex of ``final`` then starts from the image of its nearest sample (in
+    3-D) and descends on the target's edge graph (:func:`_descend`).
     """
     workers = _threads.current() or -1
+    ki = C.shape[0]
     _, near = cKDTree(source.V[sample]).query(source.V[final], workers=workers)
-    start = data[_nearest(phi_s[sample] @ C, phi_t[data])][near]
-    return _descend(phi_s[final] @ C, phi_t, _neighbours(target), start)
+    start = data.nearest(phi_s[sample, :ki] @ C, ki)[near]
+    return _descend(phi_s[final, :ki] @ C, phi_t[:, :ki], _neighbours(target), start)
 
 
 def _neighbours(shape: Shape) -> np.ndarray:
@@ -264,11 +318,14 @@ def refine_map(
 
     Notes
     -----
-    Cost per iteration: the functional map is ``O(n_s k²)``; the map recovery is a
-    nearest-neighbour search of ``n_s`` queries among ``n_t`` points in ``kᵢ``
-    dimensions (the Rust core's blocked matrix-product search, ``O(n_s n_t kᵢ)``;
-    ``max_vertices`` bounds ``n_s`` for all iterations but the last).  Bidirectional
-    refinement doubles the cost of every iteration but the last.
+    Cost per iteration: the functional map is ``O(n_s k²)``; the map recovery is an
+    exact nearest-neighbour search of ``n_s`` queries among ``n_t`` points in ``kᵢ``
+    dimensions (``max_vertices`` bounds ``n_s`` for all iterations but the last).
+    Below :data:`GROUPED_FROM` points it is the Rust core's blocked matrix-product
+    search, ``O(n_s n_t kᵢ)``; from there on the points are cut once into compact
+    groups (:class:`_Rows`) and a query reads only the groups that can hold its
+    nearest point, a few per cent of them.  Bidirectional refinement doubles the
+    cost of every iteration but the last.
     """
     if not isinstance(source, Shape):
         raise InputError(f"`source` must be an hkmatch.Shape, got {type(source).__name__}")
@@ -345,6 +402,9 @@ def refine_map(
         data_it = _subsample(target.V, data, max_vertices)
     w = mass[sample]
     T = T0[sample]
+    # the searches of every iteration: among the target's rows, and back among the source's
+    fwd = _Rows(target, phi_t, data_it, k)
+    bwd = _Rows(source, phi_s, sample, k) if bidirectional else None
     # the map back: from the target's (sampled) vertices onto the source's
     w_back = target.laplacian()[1].diagonal()[data_it]
     T_back: np.ndarray | None = None
@@ -377,15 +437,13 @@ def refine_map(
                 C_back = _fit(phi_t[data_it, :ki], phi_s[T_back, :ki], w_back, subsampled)
                 C = 0.5 * (C + C_back.T)
             if not last:
-                T = data_it[_nearest(phi_s[sample, :ki] @ C, phi_t[data_it, :ki])]
-                if bidirectional:
-                    T_back = sample[_nearest(phi_t[data_it, :ki] @ C.T, phi_s[sample, :ki])]
+                T = fwd.nearest(phi_s[sample, :ki] @ C, ki)
+                if bwd is not None:
+                    T_back = bwd.nearest(phi_t[data_it, :ki] @ C.T, ki)
             elif not subsampled:
-                out[final] = data[_nearest(phi_s[final, :ki] @ C, phi_t[data, :ki])]
+                out[final] = fwd.nearest(phi_s[final, :ki] @ C, ki)  # data_it is data
             else:
-                out[final] = _from_samples(
-                    source, target, phi_s[:, :ki], phi_t[:, :ki], C, sample, data_it, final
-                )
+                out[final] = _from_samples(source, target, phi_s, phi_t, C, sample, fwd, final)
     finally:
         serial.close()
     return out

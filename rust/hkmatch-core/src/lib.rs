@@ -14,6 +14,7 @@ pub mod hkm;
 pub mod l2;
 #[cfg(target_arch = "x86_64")]
 mod l2_avx512;
+pub mod l2_grouped;
 pub mod linf;
 pub mod ordering;
 pub mod pool;
@@ -24,5 +25,6 @@ pub use fmap::orientation_operators;
 pub use geodesic::{pair_geodesic, EdgeGraph};
 pub use hkm::{heat_kernel_map, landmark_energies, propagate, Spectrum};
 pub use l2::{l2_descend, l2_nearest};
+pub use l2_grouped::{l2_groups, l2_nearest_grouped};
 pub use linf::{linf_nearest, LinfTree};
 pub use pool::check_threads;

@@ -224,6 +224,81 @@ fn l2_nearest<'py>(
     Ok((PyArray1::from_vec(py, idx), PyArray1::from_vec(py, dist)))
 }
 
+/// Groups of the rows of ``data`` for :func:`l2_nearest_grouped`.
+///
+/// Greedy farthest-point centres (row 0 first, then the row farthest from every
+/// centre so far, ties to the lowest index); each row is in the group of its nearest
+/// centre (ties to the earlier one). Sequential and deterministic.
+///
+/// Parameters
+/// ----------
+/// data : (m, d) float64
+/// groups : int
+///     Number of groups (at least 1; fewer when ``data`` has fewer distinct rows).
+///
+/// Returns
+/// -------
+/// (m,) int64
+///     The group of every row, ``0 .. g - 1``.
+#[pyfunction]
+#[pyo3(signature = (data, groups))]
+fn l2_groups<'py>(
+    py: Python<'py>,
+    data: &Bound<'py, PyAny>,
+    groups: i64,
+) -> PyResult<Bound<'py, PyArray1<i64>>> {
+    let x = array::<f64>(data, "data", 2, "(m, d)")?;
+    if groups < 1 {
+        return Err(PyValueError::new_err(format!(
+            "`groups` must be at least 1, got {groups}"
+        )));
+    }
+    let d = x.shape()[1];
+    let xs = slice(&x);
+    let out = py.detach(|| core::l2_groups(xs, d, groups as usize)).py()?;
+    Ok(PyArray1::from_vec(py, out))
+}
+
+/// Exact Euclidean nearest row of ``data``, the rows in groups, for every row of ``query``.
+///
+/// The rows of group ``k`` are ``starts[k]:starts[k + 1]``; a group is read only when
+/// the bound from its centroid and radius (in ``data``'s own columns) lets it hold a
+/// row as close as the best so far, so compact groups (:func:`l2_groups`) make the
+/// search read a few per cent of the rows. The answer is exact in double precision
+/// and does not depend on the grouping.
+///
+/// Parameters
+/// ----------
+/// query : (n, d) float64
+/// data : (m, d) float64
+/// starts : (g + 1,) int64
+///     ``0``, non-decreasing, ending at ``m``.
+/// threads : int, optional
+///
+/// Returns
+/// -------
+/// index : (n,) int64
+///     Row of ``data`` nearest to each query; ties go to the lowest index.
+/// distance : (n,) float64
+#[pyfunction]
+#[pyo3(signature = (query, data, starts, threads=None))]
+fn l2_nearest_grouped<'py>(
+    py: Python<'py>,
+    query: &Bound<'py, PyAny>,
+    data: &Bound<'py, PyAny>,
+    starts: &Bound<'py, PyAny>,
+    threads: Option<i64>,
+) -> PyResult<IndexAndDistance<'py>> {
+    let threads = core::check_threads(threads).py()?;
+    let (q, x, d) = query_and_data(query, data)?;
+    let st = array::<i64>(starts, "starts", 1, "(g + 1,)")?;
+    let (qs, xs, ss) = (slice(&q), slice(&x), slice(&st));
+    let (idx, dist) = py
+        .detach(|| core::l2_nearest_grouped(qs, xs, d, ss, threads))
+        .py()?;
+    Ok((PyArray1::from_vec(py, idx), PyArray1::from_vec(py, dist)))
+}
+
 /// Greedy descent on a graph towards the Euclidean nearest row of ``data``.
 ///
 /// Every query starts at ``start[i]`` and moves to the closest row among
@@ -800,6 +875,8 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(linf_nearest, m)?)?;
     m.add_function(wrap_pyfunction!(l2_nearest, m)?)?;
     m.add_function(wrap_pyfunction!(l2_descend, m)?)?;
+    m.add_function(wrap_pyfunction!(l2_groups, m)?)?;
+    m.add_function(wrap_pyfunction!(l2_nearest_grouped, m)?)?;
     m.add_function(wrap_pyfunction!(heat_kernel_map, m)?)?;
     m.add_function(wrap_pyfunction!(landmark_energies, m)?)?;
     m.add_function(wrap_pyfunction!(propagate, m)?)?;
