@@ -176,6 +176,25 @@ def test_fit_is_the_weighted_least_squares_map():
         np.testing.assert_allclose(_fit(A[:, :ki], B, w, False), A[:, :ki].T @ (w[:, None] * B))
 
 
+def test_one_factor_fits_every_prefix_as_lstsq_does(figure_source):
+    """_LeastSquares (one Cholesky factor at k) against lstsq at every kᵢ, cached per shape."""
+    from hkmatch.refine import _LeastSquares
+
+    phi = figure_source.spectrum(K_FIGURE).evecs
+    ids = np.arange(0, figure_source.n_vertices, 3)
+    w = figure_source.laplacian()[1].diagonal()[ids]
+    lsq = _LeastSquares.of(figure_source, phi, ids, K_FIGURE)
+    assert lsq is not None and _LeastSquares.of(figure_source, phi, ids, K_FIGURE) is lsq
+    rng = np.random.default_rng(2)
+    sw = np.sqrt(w)[:, None]
+    for ki in (2, 17, K_FIGURE):
+        B = rng.standard_normal((ids.size, ki))
+        want = np.linalg.lstsq(sw * phi[ids, :ki], sw * B, rcond=None)[0]
+        np.testing.assert_allclose(lsq.fit(B), want, atol=1e-9)
+    # fewer rows than columns: no factor, the iterations solve as _fit does
+    assert _LeastSquares.of(figure_source, phi, ids[:10], K_FIGURE) is None
+
+
 def test_untrusted_initial_images_are_never_read(figure_pair, figure_source, figure_target):
     """Only the trusted images inform the first map; the others may be anything."""
     truth = figure_pair.truth

@@ -55,6 +55,7 @@ import hashlib
 from typing import Any
 
 import numpy as np
+from scipy.linalg import solve_triangular
 from scipy.spatial import cKDTree
 
 from . import _core, _threads
@@ -235,6 +236,43 @@ def _fit(A: np.ndarray, B: np.ndarray, w: np.ndarray, subsampled: bool) -> np.nd
     return np.linalg.solve(Aw.T @ A, Aw.T @ B)
 
 
+class _LeastSquares:
+    """``argmin_C ‖√w (Φ[rows, :kᵢ] C − B)‖`` for every ``kᵢ ≤ k``, from one factor.
+
+    The Gram matrix of ``Φ[rows, :kᵢ]`` is the leading block of the one at ``k``, so
+    the Cholesky factor of the first is the leading block of the second's, and so is
+    its inverse (the inverse of a triangular matrix's leading block is the leading
+    block of its inverse): every fit is then ``Lᵢ⁻ᵀ Lᵢ⁻¹ (√w Φ[rows, :kᵢ])ᵀ √w B``,
+    two small products, instead of a Gram matrix and a solve per iteration.
+    Shape-only (built once per shape, row set and ``k``).  ``None`` from
+    :meth:`of` when the Gram matrix is not numerically positive definite (the
+    iterations then solve as :func:`_fit` does).
+    """
+
+    def __init__(self, A: np.ndarray, w: np.ndarray) -> None:
+        self.Aw = A * w[:, None]
+        L = np.linalg.cholesky(self.Aw.T @ A)
+        self.Li = solve_triangular(L, np.eye(A.shape[1]), lower=True)
+
+    @classmethod
+    def of(cls, shape: Shape, phi: np.ndarray, ids: np.ndarray, k: int) -> _LeastSquares | None:
+        digest = hashlib.blake2b(ids.tobytes(), digest_size=16).hexdigest()
+        key = f"lsq:{k}:{digest}"
+        if key not in shape._derived:
+            w = shape.laplacian()[1].diagonal()[ids]
+            try:
+                shape._derived[key] = cls(phi[ids, :k], w)
+            except np.linalg.LinAlgError:
+                shape._derived[key] = None
+        return shape._derived[key]  # type: ignore[no-any-return]
+
+    def fit(self, B: np.ndarray) -> np.ndarray:
+        """The map ``C`` (kᵢ x kᵢ, kᵢ the columns of ``B``) of the rows' images ``B``."""
+        ki = B.shape[1]
+        Li = self.Li[:ki, :ki]
+        return Li.T @ (Li @ (self.Aw[:, :ki].T @ B))  # type: ignore[no-any-return]
+
+
 def read_rows(
     source: Shape, query: np.ndarray, n_data: int, max_vertices: int | None
 ) -> np.ndarray | None:
@@ -408,6 +446,9 @@ def refine_map(
     # the map back: from the target's (sampled) vertices onto the source's
     w_back = target.laplacian()[1].diagonal()[data_it]
     T_back: np.ndarray | None = None
+    # the least-squares fits on the samples, from one factor per shape
+    lsq_s = _LeastSquares.of(source, phi_s, sample, k) if subsampled else None
+    lsq_t = _LeastSquares.of(target, phi_t, data_it, k) if subsampled else None
 
     sizes = list(range(k0, k, step)) + [k]
     # the iterations alternate small products with the core's searches: one BLAS
@@ -428,13 +469,19 @@ def refine_map(
                 part = ok & trust[sample]
                 if np.count_nonzero(part) >= 2 * ki:
                     ok, partial = part, True
-            C = _fit(phi_s[sample[ok], :ki], phi_t[T[ok], :ki], w[ok], partial)
+            if lsq_s is not None and ok.all():
+                C = lsq_s.fit(phi_t[T, :ki])
+            else:
+                C = _fit(phi_s[sample[ok], :ki], phi_t[T[ok], :ki], w[ok], partial)
             if it == 0 and orthogonal_init:
                 U, _, Vt = np.linalg.svd(C)
                 C = U @ Vt
             if T_back is not None:
                 # Φt C' ≈ Φs[T'] and C' ≈ Cᵀ: the mean of both fits
-                C_back = _fit(phi_t[data_it, :ki], phi_s[T_back, :ki], w_back, subsampled)
+                if lsq_t is not None:
+                    C_back = lsq_t.fit(phi_s[T_back, :ki])
+                else:
+                    C_back = _fit(phi_t[data_it, :ki], phi_s[T_back, :ki], w_back, subsampled)
                 C = 0.5 * (C + C_back.T)
             if not last:
                 T = fwd.nearest(phi_s[sample, :ki] @ C, ki)
