@@ -252,7 +252,7 @@ pub fn l2_descend(
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
     fn brute(q: &[f64], x: &[f64], d: usize) -> Vec<(i64, f64)> {
@@ -279,7 +279,8 @@ mod tests {
         row
     }
 
-    fn lcg(seed: u64, len: usize) -> Vec<f64> {
+    /// Uniform values in [-1, 1) from a fixed linear congruential sequence.
+    pub(crate) fn lcg(seed: u64, len: usize) -> Vec<f64> {
         let mut s = seed;
         (0..len)
             .map(|_| {

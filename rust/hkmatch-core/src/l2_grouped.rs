@@ -360,18 +360,7 @@ pub fn l2_nearest_exact(query: &[f64], data: &[f64], d: usize) -> Result<(Vec<i6
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    fn lcg(seed: u64, len: usize) -> Vec<f64> {
-        let mut s = seed;
-        (0..len)
-            .map(|_| {
-                s = s
-                    .wrapping_mul(6364136223846793005)
-                    .wrapping_add(1442695040888963407);
-                ((s >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0
-            })
-            .collect()
-    }
+    use crate::l2::tests::lcg;
 
     /// Rows of `data` reordered by group: (reordered rows, starts, original id of each).
     fn grouped(data: &[f64], d: usize, label: &[i64]) -> (Vec<f64>, Vec<i64>, Vec<usize>) {
