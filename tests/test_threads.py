@@ -117,3 +117,56 @@ def test_match_with_the_fast_solver_is_identical_for_1_and_2_threads(monkeypatch
     assert a.landmarks.tobytes() == b.landmarks.tobytes()
     assert a.energy == b.energy
     assert np.mean(a.map[pair.truth >= 0] == pair.truth[pair.truth >= 0]) > 0.5
+
+
+def test_both_spectra_side_by_side_are_the_sequential_ones_bit_for_bit(monkeypatch):
+    from hkmatch import propagation
+
+    monkeypatch.setattr(_eigen, "_COARSE_MIN", 200)
+    pair = articulated_pair(2500, seed=5)
+    seen = []
+    real = hkmatch.Shape.spectrum
+
+    def spy(self, k, *args, **kwargs):
+        seen.append((kwargs.get("threads"), _blas_threads()))
+        return real(self, k, *args, **kwargs)
+
+    monkeypatch.setattr(hkmatch.Shape, "spectrum", spy)
+    shapes = [hkmatch.Shape(*p, eigensolver="fast") for p in (pair.source, pair.target)]
+    with _threads.limit(2):
+        ss, ts = propagation.both_spectra(*shapes, 30)
+    # half the budget each, one BLAS thread throughout, cached on the shapes
+    assert sorted(t for t, _ in seen) == [1, 1] and all(b <= {1} for _, b in seen), seen
+    assert real(shapes[0], 30) is ss and real(shapes[1], 30) is ts
+    for sp, p in ((ss, pair.source), (ts, pair.target)):
+        alone = real(hkmatch.Shape(*p, eigensolver="fast"), 30, threads=2)
+        assert sp.evals.tobytes() == alone.evals.tobytes()
+        assert sp.evecs.tobytes() == alone.evecs.tobytes()
+
+
+def test_both_spectra_run_one_after_the_other_when_side_by_side_does_not_pay(
+    monkeypatch, figure_source, figure_target
+):
+    from hkmatch import propagation
+
+    class Refused:
+        def __init__(self, *args, **kwargs):
+            raise AssertionError("no side-by-side solve expected")
+
+    monkeypatch.setattr(propagation, "ThreadPoolExecutor", Refused)
+    with _threads.limit(1):  # a budget of one thread
+        propagation.both_spectra(figure_source, figure_target, 20)
+    propagation.both_spectra(figure_source, figure_source, 20)  # one shape
+    monkeypatch.setattr(propagation, "SIDE_BY_SIDE_MAX", 100)  # large shapes
+    with _threads.limit(2):
+        propagation.both_spectra(figure_source, figure_target, 20)
+
+
+def test_both_spectra_report_a_failed_solve():
+    from hkmatch import propagation
+
+    pair = articulated_pair(300, seed=1)
+    big = hkmatch.Shape(*articulated_pair(600, seed=1).source)
+    small = hkmatch.Shape(*pair.source)
+    with _threads.limit(2), pytest.raises(hkmatch.InputError, match=r"`k`=400 is too large"):
+        propagation.both_spectra(big, small, 400)

@@ -10,6 +10,9 @@ takes, and the heat-kernel energies of landmark sets.
 
 from __future__ import annotations
 
+import contextvars
+import os
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
@@ -19,14 +22,50 @@ from .shape import Shape, Spectrum
 
 __all__ = ["Problem", "pointwise", "residuals"]
 
+#: Largest shape (vertices) whose spectrum is computed side by side with the other's.
+#: Above it each eigensolve uses the whole budget well by itself (its block solves
+#: run in parallel), and two at once would need twice the memory (5.3 GiB for one at
+#: 500k vertices).
+SIDE_BY_SIDE_MAX = 100_000
+
+
+def _cores() -> int:
+    """The cores this process may run on (its affinity where the OS reports it)."""
+    if hasattr(os, "sched_getaffinity"):
+        return len(os.sched_getaffinity(0)) or 1
+    return os.cpu_count() or 1
+
+
+def both_spectra(src: Shape, tgt: Shape, k: int) -> tuple[Spectrum, Spectrum]:
+    """``(src.spectrum(k), tgt.spectrum(k))``, side by side when that pays.
+
+    At the sizes of :data:`SIDE_BY_SIDE_MAX` and below, one eigensolve gains little
+    from a second thread (12.5k vertices: 0.82 s on two threads, 1.02 s on one), so
+    with a budget of two or more the two shapes are solved at once on half of it
+    each: the same spectra bit for bit (they do not depend on the thread count),
+    0.55-0.75 s for both instead of 0.81-0.84 s.  One BLAS thread is held for the
+    whole section, so neither solve's own limit can lift the other's.
+    """
+    from . import _threads
+
+    budget = _threads.current() or _cores()
+    if src is tgt or budget < 2 or max(src.n_vertices, tgt.n_vertices) > SIDE_BY_SIDE_MAX:
+        return src.spectrum(k), tgt.spectrum(k)
+    half = budget // 2
+    with _threads.serial_blas(), ThreadPoolExecutor(2) as pool:
+        jobs = [
+            pool.submit(contextvars.copy_context().run, sh.spectrum, k, threads=n)
+            for sh, n in ((src, budget - half), (tgt, half))
+        ]
+        return jobs[0].result(), jobs[1].result()
+
 
 class Problem:
     """Both spectra restricted to referenced vertices, ready for the Rust core."""
 
     def __init__(self, src: Shape, tgt: Shape, k: int, n_times: int, times: Any) -> None:
         self.src, self.tgt = src, tgt
-        self.ss: Spectrum = src.spectrum(k)
-        self.ts: Spectrum = tgt.spectrum(k)
+        self.ss, self.ts = both_spectra(src, tgt, k)
         if times is None:
             self.times = default_times(self.ss, n_times)
         else:
