@@ -156,6 +156,9 @@ def test_both_spectra_run_one_after_the_other_when_side_by_side_does_not_pay(
     monkeypatch.setattr(propagation, "ThreadPoolExecutor", Refused)
     with _threads.limit(1):  # a budget of one thread
         propagation.both_spectra(figure_source, figure_target, 20)
+    # no budget given: the Rust core's global pool's (a batch worker's share)
+    monkeypatch.setenv("RAYON_NUM_THREADS", "1")
+    propagation.both_spectra(figure_source, figure_target, 20)
     propagation.both_spectra(figure_source, figure_source, 20)  # one shape
     monkeypatch.setattr(propagation, "SIDE_BY_SIDE_MAX", 100)  # large shapes
     with _threads.limit(2):

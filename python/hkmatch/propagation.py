@@ -30,7 +30,14 @@ SIDE_BY_SIDE_MAX = 100_000
 
 
 def _cores() -> int:
-    """The cores this process may run on (its affinity where the OS reports it)."""
+    """The default thread budget: what the Rust core's global pool gets.
+
+    ``RAYON_NUM_THREADS`` where it is set (the batch's worker processes set it to
+    their share of the cores), else the cores this process may run on.
+    """
+    env = os.environ.get("RAYON_NUM_THREADS", "")
+    if env.isdigit() and int(env) >= 1:
+        return int(env)
     if hasattr(os, "sched_getaffinity"):
         return len(os.sched_getaffinity(0)) or 1
     return os.cpu_count() or 1
