@@ -17,12 +17,13 @@ from __future__ import annotations
 import contextlib
 import contextvars
 import functools
+import os
 from collections.abc import Iterator
 from typing import Any, Callable, TypeVar
 
 import numpy as np
 
-__all__ = ["bounded", "current", "limit", "serial_blas"]
+__all__ = ["bounded", "cores", "current", "default_budget", "limit", "serial_blas"]
 
 _CURRENT: contextvars.ContextVar[int | None] = contextvars.ContextVar(
     "hkmatch_threads", default=None
@@ -34,6 +35,26 @@ F = TypeVar("F", bound=Callable[..., Any])
 def current() -> int | None:
     """The thread budget of the enclosing :func:`limit` (None: no bound)."""
     return _CURRENT.get()
+
+
+def cores() -> int:
+    """The cores this process may run on (its CPU affinity where the OS reports it)."""
+    try:
+        return len(os.sched_getaffinity(0)) or 1
+    except AttributeError:  # pragma: no cover - not Linux
+        return os.cpu_count() or 1
+
+
+def default_budget() -> int:
+    """The budget without ``threads=``: what the Rust core's global pool gets.
+
+    ``RAYON_NUM_THREADS`` where it is set (the batch's worker processes set it to
+    their share of the cores), else :func:`cores`.
+    """
+    env = os.environ.get("RAYON_NUM_THREADS", "")
+    if env.isdigit() and int(env) >= 1:
+        return int(env)
+    return cores()
 
 
 def check(threads: Any) -> int | None:

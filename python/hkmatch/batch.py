@@ -54,7 +54,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from . import _store
+from . import _store, _threads
 from ._atomic import write_atomic
 from ._progress import PairProgress, fmt_seconds
 from .groundtruth import MESH_SUFFIXES
@@ -364,13 +364,6 @@ class _Lost(Exception):
     """The worker running a task died."""
 
 
-def _cores() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # pragma: no cover - not Linux
-        return os.cpu_count() or 1
-
-
 def _thread_env(threads: int) -> dict[str, str]:
     """Thread limits for a worker: ``threads``, or lower where the environment says so."""
     env = {}
@@ -402,7 +395,7 @@ class _Futures:
         self.workers = workers
         self.processes = processes
         self.generation = 0
-        self.env = _thread_env(max(1, _cores() // workers)) if processes else {}
+        self.env = _thread_env(max(1, _threads.cores() // workers)) if processes else {}
         self._start()
 
     @property
@@ -509,13 +502,13 @@ class _Dask:
         self.own: list[Any] = []
         if client is None:
             if scheduler == "local":
-                n = workers or _cores()
+                n = workers or _threads.cores()
                 cluster = self.distributed.LocalCluster(
                     n_workers=n,
                     threads_per_worker=1,
                     processes=True,
                     dashboard_address=None,
-                    env=_thread_env(max(1, _cores() // n)),
+                    env=_thread_env(max(1, _threads.cores() // n)),
                 )
                 self.own.append(cluster)
                 client = self.distributed.Client(cluster)
@@ -581,7 +574,7 @@ def _engine(client: Any, scheduler: str | None, workers: int | None, jobs: int) 
             )
         return _Dask(client, scheduler, workers)
     if workers is None:
-        workers = _cores()
+        workers = _threads.cores()
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise InputError(f"`workers` must be a positive integer, got {workers!r}")
     if workers == 1:

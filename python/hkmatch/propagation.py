@@ -11,7 +11,6 @@ takes, and the heat-kernel energies of landmark sets.
 from __future__ import annotations
 
 import contextvars
-import os
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
@@ -29,20 +28,6 @@ __all__ = ["Problem", "pointwise", "residuals"]
 SIDE_BY_SIDE_MAX = 100_000
 
 
-def _cores() -> int:
-    """The default thread budget: what the Rust core's global pool gets.
-
-    ``RAYON_NUM_THREADS`` where it is set (the batch's worker processes set it to
-    their share of the cores), else the cores this process may run on.
-    """
-    env = os.environ.get("RAYON_NUM_THREADS", "")
-    if env.isdigit() and int(env) >= 1:
-        return int(env)
-    if hasattr(os, "sched_getaffinity"):
-        return len(os.sched_getaffinity(0)) or 1
-    return os.cpu_count() or 1
-
-
 def both_spectra(src: Shape, tgt: Shape, k: int) -> tuple[Spectrum, Spectrum]:
     """``(src.spectrum(k), tgt.spectrum(k))``, side by side when that pays.
 
@@ -55,7 +40,7 @@ def both_spectra(src: Shape, tgt: Shape, k: int) -> tuple[Spectrum, Spectrum]:
     """
     from . import _threads
 
-    budget = _threads.current() or _cores()
+    budget = _threads.current() or _threads.default_budget()
     if src is tgt or budget < 2 or max(src.n_vertices, tgt.n_vertices) > SIDE_BY_SIDE_MAX:
         return src.spectrum(k), tgt.spectrum(k)
     half = budget // 2
