@@ -96,6 +96,14 @@ def _nearest(query: np.ndarray, data: np.ndarray) -> np.ndarray:
     return idx
 
 
+def _per_rows(shape: Shape, kind: str, k: int, ids: np.ndarray, build: Any) -> Any:
+    """``build()``, once per shape, ``kind``, row set ``ids`` and ``k`` (shape-only)."""
+    key = f"{kind}:{k}:{hashlib.blake2b(ids.tobytes(), digest_size=16).hexdigest()}"
+    if key not in shape._derived:
+        shape._derived[key] = build()
+    return shape._derived[key]
+
+
 class _Rows:
     """Nearest-row searches among the rows ``ids`` of one shape's spectral embedding.
 
@@ -113,15 +121,15 @@ class _Rows:
         self.ordered: np.ndarray | None = None
         if ids.size < GROUPED_FROM:
             return
-        digest = hashlib.blake2b(ids.tobytes(), digest_size=16).hexdigest()
-        key = f"l2_groups:{k}:{digest}"
-        if key not in shape._derived:
+
+        def build() -> tuple[np.ndarray, np.ndarray]:
             rows = np.ascontiguousarray(phi[ids, :k])
             label = _core.l2_groups(rows, max(1, ids.size // GROUP_ROWS))
             order = np.argsort(label, kind="stable")
             starts = np.concatenate([[0], np.cumsum(np.bincount(label))]).astype(np.int64)
-            shape._derived[key] = (ids[order], starts)
-        self.ordered, self.starts = shape._derived[key]
+            return ids[order], starts
+
+        self.ordered, self.starts = _per_rows(shape, "l2_groups", k, ids, build)
 
     def nearest(self, query: np.ndarray, ki: int) -> np.ndarray:
         """The id (in ``ids``) of the row nearest to every row of ``query`` in ``ki`` columns."""
@@ -256,15 +264,14 @@ class _LeastSquares:
 
     @classmethod
     def of(cls, shape: Shape, phi: np.ndarray, ids: np.ndarray, k: int) -> _LeastSquares | None:
-        digest = hashlib.blake2b(ids.tobytes(), digest_size=16).hexdigest()
-        key = f"lsq:{k}:{digest}"
-        if key not in shape._derived:
-            w = shape.laplacian()[1].diagonal()[ids]
+
+        def build() -> _LeastSquares | None:
             try:
-                shape._derived[key] = cls(phi[ids, :k], w)
+                return cls(phi[ids, :k], shape.laplacian()[1].diagonal()[ids])
             except np.linalg.LinAlgError:
-                shape._derived[key] = None
-        return shape._derived[key]  # type: ignore[no-any-return]
+                return None
+
+        return _per_rows(shape, "lsq", k, ids, build)  # type: ignore[no-any-return]
 
     def fit(self, B: np.ndarray) -> np.ndarray:
         """The map ``C`` (kᵢ x kᵢ, kᵢ the columns of ``B``) of the rows' images ``B``."""

@@ -7,8 +7,8 @@
 //! centroid `c_g` and a radius `R_g`; no row of `g` is closer to a query `q` than
 //! `‖q − c_g‖ − R_g` (triangle inequality). [`l2_nearest_grouped`] scans the group
 //! of the nearest centroid first, which bounds the answer, and then only the groups
-//! whose lower bound is below it: on SCAPE maps, 50–75 of 5000 rows per query at
-//! 400 groups, where the blocked search of [`crate::l2`] reads all 5000.
+//! whose lower bound is below it: on SCAPE maps, 50–75 of 5000 rows per query with
+//! groups of about 12 rows, where the blocked search of [`crate::l2`] reads all 5000.
 //!
 //! Distances to the rows are exact double-precision sums in one fixed order; the
 //! centroid distances come from a double-precision matrix product, and the bound
@@ -342,7 +342,8 @@ pub fn l2_nearest_grouped(
 
 /// The exact double-precision brute force that [`l2_nearest_grouped`] equals (the
 /// same distance function, ties to the lowest index): the oracle of the tests.
-pub fn l2_nearest_exact(query: &[f64], data: &[f64], d: usize) -> Result<(Vec<i64>, Vec<f64>)> {
+#[cfg(test)]
+fn l2_nearest_exact(query: &[f64], data: &[f64], d: usize) -> Result<(Vec<i64>, Vec<f64>)> {
     let n = check_points("query", query, d)?;
     let m = check_points("data", data, d)?;
     let kern = Kernel::detect();
