@@ -94,7 +94,10 @@ def test_match_npy_and_json(meshes, tmp_path, capsys):
     for key in ("landmarks", "energy", "runner_up_ratio", "timings", "params", "versions"):
         assert key in r, key
     assert isinstance(r["landmarks"], list) and all(len(pq) == 2 for pq in r["landmarks"])
-    assert r["energy"] >= 0 and r["runner_up_ratio"] > 0
+    # NaN (no clearly different alternative, as for this exact copy on some CPUs' BLAS)
+    # is written as null; a ratio is >= 1 by definition
+    assert r["energy"] >= 0
+    assert r["runner_up_ratio"] is None or r["runner_up_ratio"] >= 1
     assert r["params"]["k"] == int(K_CLI) and r["params"]["n_times"] == 8
     assert "total" in r["timings"]
     assert r["versions"]["hkmatch"] == hkmatch.__version__
