@@ -285,3 +285,22 @@ def test_submit_to_a_pool_broken_before_any_result_was_read():
         assert eng.generation == 2
     finally:
         eng.close(cancel=True)
+
+
+def test_the_shape_stage_computes_the_refinements_spectrum(shapes, tmp_path):
+    """With refine_k the per-shape stage solves for refine_k pairs (capped below the
+    vertex count), so the pairs find every spectrum they need in the cache."""
+    d, _ = shapes
+    assert batch._spectrum_k({"k": K}) == (K, K)
+    assert batch._spectrum_k({"k": K, "refine_k": 45}) == (K, 45)
+    assert batch._spectrum_k({"k": K, "refine_k": 45, "refine": False}) == (K, K)
+    cache = tmp_path / "cache"
+    got = batch._shape_task("p0", str(d / "p0.off"), str(cache), K, 45)
+    assert "error" not in got and got["computed"] is True
+    n = got["n_vertices"]
+    sh = hkmatch.Shape.load(d / "p0.off", cache_dir=cache)
+    assert got["cache_file"] == f"spectrum-{sh._cache_key(45)}.npz"
+    assert (cache / got["cache_file"]).exists()
+    # more than the shape has: capped like the refinement's schedule
+    got = batch._shape_task("p0", str(d / "p0.off"), str(cache), K, 10 * n)
+    assert got["cache_file"] == f"spectrum-{sh._cache_key(n - 1)}.npz"

@@ -5,7 +5,7 @@ from __future__ import annotations
 import hkmatch
 import numpy as np
 import pytest
-from conftest import K_FIGURE, bumpy_sphere, permuted_copy, random_rotation
+from conftest import K_FIGURE, bumpy_sphere, icosphere, permuted_copy, random_rotation
 from hkmatch import InputError, Match, Shape
 from scipy.spatial import cKDTree
 
@@ -233,3 +233,58 @@ def test_final_refinement_that_loses_the_orientation_is_run_again(data_dir):
     gt = bm.ground_truth("cat4", "cat6", n_source=src.n_vertices, n_target=tgt.n_vertices)
     m = hkmatch.match(src, tgt)
     assert score(src, tgt, m.map, gt).mean < 0.11
+
+
+def test_final_refinement_schedule(monkeypatch, figure_source, figure_target):
+    """The final refinement zooms in from k // 5 in steps of k // 50 (half the pool's
+    step), up to refine_k when it is given, below the vertex count of both shapes."""
+    import hkmatch.matching as mm
+
+    opts = hkmatch.MatchOptions()
+    assert opts.refine_schedule(figure_source, figure_target) == (100, 20, 2)
+    assert opts.k_refine == 100
+    big = hkmatch.MatchOptions(refine_k=150)
+    assert big.refine_schedule(figure_source, figure_target) == (150, 20, 2)
+    small = hkmatch.Shape(*icosphere(1))  # 42 vertices
+    assert hkmatch.MatchOptions(k=30, refine_k=80).refine_schedule(small, small) == (41, 6, 1)
+    # the pipeline passes exactly that schedule to the final refinement
+    seen = []
+    real = mm.refine_map
+
+    def spy(*a, **kw):
+        seen.append((kw.get("k"), kw.get("k0"), kw.get("step")))
+        return real(*a, **kw)
+
+    monkeypatch.setattr(mm, "refine_map", spy)
+    hkmatch.match(figure_source, figure_target, k=K_FIGURE)
+    assert seen and seen[0] == (K_FIGURE, K_FIGURE // 5, 1)
+
+
+def test_refine_k_takes_one_eigensolve_per_shape(figure_pair):
+    """With refine_k > k the spectrum stage solves for refine_k pairs once per shape;
+    the search's k pairs are its leading columns, and params record refine_k."""
+    src = hkmatch.Shape(*figure_pair.source)
+    tgt = hkmatch.Shape(*figure_pair.target)
+    m = hkmatch.match(src, tgt, k=30, refine_k=45)
+    assert m.params["refine_k"] == 45 and m.params["k"] == 30
+    for sh in (src, tgt):
+        ks = {k for k, _ in sh._spectra}
+        assert max(ks) == 45 and 30 in ks
+        solver = next(s for k, s in sh._spectra if k == 45)
+        np.testing.assert_array_equal(
+            sh._spectra[(30, solver)].evecs, sh._spectra[(45, solver)].evecs[:, :30]
+        )
+    err = hkmatch.geodesic_error(tgt, m.map, figure_pair.truth)
+    assert float(np.mean(err)) < 0.05
+    # without refinement no larger spectrum is computed
+    src2 = hkmatch.Shape(*figure_pair.source)
+    hkmatch.match(src2, tgt, k=30, refine_k=45, refine=False)
+    assert {k for k, _ in src2._spectra} == {30}
+
+
+def test_refine_k_is_checked():
+    with pytest.raises(InputError, match=r"`refine_k` \(50\) must not be smaller than `k` \(100\)"):
+        hkmatch.MatchOptions(refine_k=50)
+    with pytest.raises(InputError, match=r"`refine_k` must be an integer >= 2, got 1.5"):
+        hkmatch.MatchOptions(refine_k=1.5)
+    assert hkmatch.MatchOptions(refine_k=100).k_refine == 100

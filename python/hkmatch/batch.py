@@ -246,13 +246,31 @@ def _worker_info() -> dict[str, Any]:
     return {"host": socket.gethostname(), "pid": os.getpid(), "peak_rss_mb": rss}
 
 
-def _shape_task(name: str, path: str, cache: str, k: int) -> dict[str, Any]:
-    """Load a mesh and compute (or find) its spectrum in the cache; small result only."""
+def _spectrum_k(options: dict[str, Any]) -> tuple[int, int]:
+    """The eigenpairs a match with ``options`` needs per shape: ``k``, and the refinement's."""
+    defaults = _match_defaults()
+    k = int(options.get("k", defaults["k"]))
+    rk = options.get("refine_k", defaults.get("refine_k"))
+    if options.get("refine", defaults["refine"]) and rk is not None:
+        return k, max(k, int(rk))
+    return k, k
+
+
+def _shape_task(
+    name: str, path: str, cache: str, k: int, k_refine: int | None = None
+) -> dict[str, Any]:
+    """Load a mesh and compute (or find) its spectrum in the cache; small result only.
+
+    ``k_refine`` (the refinement's eigenpairs, when more than ``k``) is capped below
+    the shape's referenced vertices, as the refinement caps it.
+    """
     t0 = time.perf_counter()
     caught: list[str] = []
     try:
         sh = _shape(path, cache, caught)  # kept: this worker's pairs reuse it
         t1 = time.perf_counter()
+        if k_refine is not None and k_refine > k:
+            k = max(k, min(k_refine, int(sh.referenced.sum()) - 1))
         cache_file = Path(cache) / f"spectrum-{sh._cache_key(k)}.npz"
         computed = not cache_file.exists()
         with warnings.catch_warnings():
@@ -817,7 +835,7 @@ class _Driver:
             names = list(dict.fromkeys(n for p in todo for n in p))
             waiting: dict[str, list[tuple[str, str]]] = {n: [] for n in names}
             pending: dict[Any, _Task] = {}
-            k = int(self.options.get("k", _match_defaults()["k"]))
+            k, k_refine = _spectrum_k(self.options)
 
             def submit(task: _Task) -> None:
                 task.attempts += 1
@@ -865,7 +883,7 @@ class _Driver:
             if self.shape_stage:
                 for n in names:
                     key = f"shape-{n}-{self.options_hash}"
-                    args = (n, str(self.meshes[n]), str(self.cache), k)
+                    args = (n, str(self.meshes[n]), str(self.cache), k, k_refine)
                     submit(_Task("shape", key, _shape_task, args))
                 for s, t in todo:
                     waiting[s].append((s, t))

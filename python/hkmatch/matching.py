@@ -28,7 +28,7 @@ from ._threads import check as _check_threads
 from ._threads import limit as _limit_threads
 from .choice import ORIENTATION_BAR, Choice, OrientationTest, choose
 from .heat import _check_ids, _check_times
-from .propagation import Problem, pointwise, residuals
+from .propagation import Problem, both_spectra, pointwise, residuals
 from .refine import read_rows, refine_map
 from .search import CANDIDATE_DTYPE, search, solution_dtype
 from .shape import InputError, Shape, as_shape
@@ -37,6 +37,11 @@ __all__ = ["Match", "MatchOptions", "match", "symmetry"]
 
 #: landmark sets of lowest energy that are fitted, refined and compared
 N_POOL = 4
+#: the final refinement adds ``k // FINAL_STEP_DIVISOR`` eigenpairs per iteration (2 for
+#: k = 100), half the step of the pool's coarse refinements: zooming in more slowly
+#: gave SCAPE every 10th pair 0.0278 -> 0.0248 for 0.65 s more; step 1 gave 0.0245
+#: for 2 s more (the original ZoomOut's step)
+FINAL_STEP_DIVISOR = 50
 
 
 @dataclass(frozen=True)
@@ -150,6 +155,10 @@ class MatchOptions:
         Refine the propagated map (step 8).
     refine_vertices : int or None
         Vertices per shape the refinement iterates on (None: all).
+    refine_k : int or None
+        Eigenpairs the refinement ends at (None: ``k``).  Larger values continue
+        ZoomOut past ``k`` with the same step (the spectrum stage then computes
+        ``refine_k`` eigenpairs; the search and the choice use the first ``k``).
     """
 
     k: int = 100
@@ -165,6 +174,7 @@ class MatchOptions:
     exclude_identity: bool = False
     refine: bool = True
     refine_vertices: int | None = 5000
+    refine_k: int | None = None
 
     def __post_init__(self) -> None:
         for name, lo in (
@@ -180,11 +190,33 @@ class MatchOptions:
             object.__setattr__(
                 self, "refine_vertices", _int_option(self.refine_vertices, "refine_vertices", 2)
             )
+        if self.refine_k is not None:
+            object.__setattr__(self, "refine_k", _int_option(self.refine_k, "refine_k", 2))
+            if self.refine_k < self.k:
+                raise InputError(
+                    f"`refine_k` ({self.refine_k}) must not be smaller than `k` ({self.k})"
+                )
         if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)):
             raise InputError(f"`seed` must be an integer, got {self.seed!r}")
         object.__setattr__(self, "seed", int(self.seed))
         if self.times is not None:
             object.__setattr__(self, "times", _check_times(self.times))
+
+    @property
+    def k_refine(self) -> int:
+        """The eigenpairs the refinement ends at."""
+        return self.k if self.refine_k is None else self.refine_k
+
+    def refine_schedule(self, src: Shape, tgt: Shape) -> tuple[int, int, int]:
+        """:func:`hkmatch.refine.refine_map`'s ``(k, k0, step)``.
+
+        From ``k // 5`` in steps of ``k // FINAL_STEP_DIVISOR`` to ``refine_k``, capped
+        below the referenced vertices of either shape.
+        """
+        n_ref = min(int(src.referenced.sum()), int(tgt.referenced.sum()))
+        k0 = max(2, self.k // 5)
+        top = max(min(self.k_refine, n_ref - 1), k0)
+        return top, k0, max(1, self.k // FINAL_STEP_DIVISOR)
 
     def params(self, n_times: int, landmarks_given: bool) -> dict[str, Any]:
         """What :attr:`Match.params` records."""
@@ -199,6 +231,7 @@ class MatchOptions:
             resolve_flips=bool(self.resolve_flips),
             refine=bool(self.refine),
             refine_vertices=self.refine_vertices,
+            refine_k=self.k_refine,
             landmarks_given=landmarks_given,
         )
 
@@ -351,6 +384,11 @@ def _match(
         tgt = target if target is source else as_shape(target, "target")
     lm_user = None if auto else _user_landmarks(landmarks, src, tgt)
     with prog.stage("spectrum"):
+        if opt.refine and opt.k_refine > opt.k:
+            # one eigensolve per shape: the first k pairs serve the search and the choice
+            kr = opt.refine_schedule(src, tgt)[0]
+            if kr > opt.k:
+                both_spectra(src, tgt, kr)
         pb = Problem(src, tgt, opt.k, opt.n_times, opt.times)
     with prog.stage("orientation setup"):
         orient = OrientationTest(src, tgt)
@@ -417,8 +455,16 @@ def _match(
         with prog.stage("refinement"):
             trusted = ch.best.trusted if lm_user is None else None
             initial = full_map
+            kr, k0, step = opt.refine_schedule(src, tgt)
             full_map = refine_map(
-                src, tgt, initial, k=opt.k, max_vertices=opt.refine_vertices, trusted=trusted
+                src,
+                tgt,
+                initial,
+                k=kr,
+                k0=k0,
+                step=step,
+                max_vertices=opt.refine_vertices,
+                trusted=trusted,
             )
             if lm_user is None and ch.sign and trusted is None:
                 full_map = _kept_oriented(src, tgt, initial, full_map, ch, orient, opt)
@@ -464,6 +510,7 @@ def _kept_oriented(
     0.128 -> 0.096; no other map of the four sets triggers it).
     """
     sign, best = ch.sign, ch.best
+    kr, k0, step = opt.refine_schedule(src, tgt)
     got = sign * orient.score(refined[orient.query])
     if got >= ORIENTATION_BAR * sign * best.orientation:
         return refined
@@ -471,7 +518,9 @@ def _kept_oriented(
         src,
         tgt,
         initial,
-        k=opt.k,
+        k=kr,
+        k0=k0,
+        step=step,
         max_vertices=opt.refine_vertices,
         trusted=orient.oriented(best.refined, sign),
     )
