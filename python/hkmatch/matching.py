@@ -330,7 +330,7 @@ def match(
        landmarks, with the HKS block when ``hks``).
     8. Refinement (``refine``, beyond the paper, :mod:`hkmatch.refine`):
        bidirectional ZoomOut spectral upsampling from ``k // 5`` to ``k``
-       eigenpairs (the map back is recovered from ``Cᵀ`` and ``C`` fitted to
+       eigenpairs (``refine_k`` when given), ``k // 50`` more per iteration (the map back is recovered from ``Cᵀ`` and ``C`` fitted to
        both directions), iterated on
        ``refine_vertices`` farthest-point samples of each shape and extended to
        all vertices at the end (a repaired candidate's first functional map
@@ -455,17 +455,7 @@ def _match(
         with prog.stage("refinement"):
             trusted = ch.best.trusted if lm_user is None else None
             initial = full_map
-            kr, k0, step = opt.refine_schedule(src, tgt)
-            full_map = refine_map(
-                src,
-                tgt,
-                initial,
-                k=kr,
-                k0=k0,
-                step=step,
-                max_vertices=opt.refine_vertices,
-                trusted=trusted,
-            )
+            full_map = _final_refinement(src, tgt, initial, opt, trusted)
             if lm_user is None and ch.sign and trusted is None:
                 full_map = _kept_oriented(src, tgt, initial, full_map, ch, orient, opt)
             if sample is not None:
@@ -491,6 +481,23 @@ def _match(
     )
 
 
+def _final_refinement(
+    src: Shape, tgt: Shape, initial: np.ndarray, opt: MatchOptions, trusted: Any
+) -> np.ndarray:
+    """ZoomOut of step 8 on the options' schedule (:meth:`MatchOptions.refine_schedule`)."""
+    kr, k0, step = opt.refine_schedule(src, tgt)
+    return refine_map(
+        src,
+        tgt,
+        initial,
+        k=kr,
+        k0=k0,
+        step=step,
+        max_vertices=opt.refine_vertices,
+        trusted=trusted,
+    )
+
+
 def _kept_oriented(
     src: Shape,
     tgt: Shape,
@@ -507,23 +514,13 @@ def _kept_oriented(
     over that the coarse map had right; it is run again with its first functional
     map fitted on the cells the coarse map keeps oriented, and the map that scores
     better is kept (measured: tosca_r cat4 -> cat6, 0.73 coarse, 0.21 refined, error
-    0.128 -> 0.096; no other map of the four sets triggers it).
+    0.128 -> 0.096; at 02bc74e no other map of the four sets triggered it).
     """
     sign, best = ch.sign, ch.best
-    kr, k0, step = opt.refine_schedule(src, tgt)
     got = sign * orient.score(refined[orient.query])
     if got >= ORIENTATION_BAR * sign * best.orientation:
         return refined
-    again = refine_map(
-        src,
-        tgt,
-        initial,
-        k=kr,
-        k0=k0,
-        step=step,
-        max_vertices=opt.refine_vertices,
-        trusted=orient.oriented(best.refined, sign),
-    )
+    again = _final_refinement(src, tgt, initial, opt, orient.oriented(best.refined, sign))
     return again if sign * orient.score(again[orient.query]) > got else refined
 
 
