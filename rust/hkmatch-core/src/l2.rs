@@ -74,9 +74,9 @@ fn push(best: &mut [(f32, u32); CANDIDATES], len: &mut usize, value: f32, index:
 ///
 /// Returns `(index, distance)`, ties to the lowest index. `threads: None` runs
 /// in rayon's global pool, `Some(t)` in a pool of `t` threads. On CPUs with
-/// AVX-512 the fused kernel of `l2_avx512` runs (products and running minimum in
-/// registers); elsewhere [`l2_nearest_portable`]. Both give the exact nearest row
-/// up to single-precision near-ties.
+/// AVX-512, or AVX2 with FMA, the fused kernel of `l2_fused` runs (products and
+/// running minimum in registers); elsewhere [`l2_nearest_portable`]. All give the
+/// exact nearest row up to single-precision near-ties.
 pub fn l2_nearest(
     query: &[f64],
     data: &[f64],
@@ -84,16 +84,32 @@ pub fn l2_nearest(
     threads: Option<usize>,
 ) -> Result<(Vec<i64>, Vec<f64>)> {
     #[cfg(target_arch = "x86_64")]
-    if crate::l2_avx512::available() {
-        let n = check_points("query", query, d)?;
-        let m = check_points("data", data, d)?;
-        if m <= i32::MAX as usize {
-            return crate::pool::run_in_pool(threads, || {
-                Ok(crate::l2_avx512::nearest(query, data, d, n, m))
-            });
+    if let Some(isa) = crate::l2_fused::detect() {
+        if let Some(out) = fused(isa, query, data, d, threads)? {
+            return Ok(out);
         }
     }
     l2_nearest_portable(query, data, d, threads)
+}
+
+/// [`l2_nearest`] by the fused kernel of `isa`; `None` when there are too many data
+/// rows for its 32-bit row ids.
+#[cfg(target_arch = "x86_64")]
+fn fused(
+    isa: crate::l2_fused::Isa,
+    query: &[f64],
+    data: &[f64],
+    d: usize,
+    threads: Option<usize>,
+) -> Result<Option<(Vec<i64>, Vec<f64>)>> {
+    let n = check_points("query", query, d)?;
+    let m = check_points("data", data, d)?;
+    if m > i32::MAX as usize {
+        return Ok(None);
+    }
+    crate::pool::run_in_pool(threads, || {
+        Ok(Some(crate::l2_fused::nearest(isa, query, data, d, n, m)))
+    })
 }
 
 /// [`l2_nearest`] by blocked single-precision GEMM (`matrixmultiply`) on any CPU.
@@ -299,9 +315,8 @@ pub(crate) mod tests {
             let q = lcg(d as u64, n * d);
             let x = lcg(1000 + d as u64, m * d);
             let want = brute(&q, &x, d);
-            // the dispatching search (the AVX-512 kernel where the CPU has it) and the
-            // portable one, both against brute force
-            for search in [l2_nearest, l2_nearest_portable] {
+            // every kernel this CPU runs, against brute force
+            for search in searches() {
                 let (idx, dist) = search(&q, &x, d, Some(2)).unwrap();
                 for (r, &(bi, bd)) in want.iter().enumerate() {
                     assert_eq!(idx[r], bi, "d={d} row {r}");
@@ -324,7 +339,7 @@ pub(crate) mod tests {
             let q = lcg(n as u64 + 31, n * d);
             let x = lcg(m as u64 + 77, m * d);
             let want = brute(&q, &x, d);
-            for search in [l2_nearest, l2_nearest_portable] {
+            for search in searches() {
                 let (idx, _) = search(&q, &x, d, None).unwrap();
                 let got: Vec<i64> = want.iter().map(|w| w.0).collect();
                 assert_eq!(idx, got, "n={n} m={m} d={d}");
@@ -333,14 +348,42 @@ pub(crate) mod tests {
     }
 
     #[test]
-    fn copies_in_one_lane_of_sixteen_resolve_to_the_lowest_index() {
-        // rows 3, 19, 35 and 51 are equal (one lane of the AVX-512 kernel's panels)
+    fn copies_in_one_lane_resolve_to_the_lowest_index() {
+        // rows 3, 19, 35 and 51 are equal: one lane of the AVX-512 kernel's panels
+        // (16 lanes) and of the AVX2 kernel's (8 lanes)
         let d = 6;
         let mut x = lcg(11, 200 * d);
         let r = copy_row(&mut x, d, 3, &[19, 35, 51]);
         let q: Vec<f64> = r.iter().map(|v| v - 2e-3).collect();
-        for search in [l2_nearest, l2_nearest_portable] {
+        for search in searches() {
             assert_eq!(search(&q, &x, d, Some(2)).unwrap().0, vec![3]);
+        }
+    }
+
+    type Search = Box<dyn Fn(&[f64], &[f64], usize, Option<usize>) -> Result<(Vec<i64>, Vec<f64>)>>;
+
+    /// The dispatching search, the portable one and every fused kernel this CPU runs.
+    fn searches() -> Vec<Search> {
+        let mut out: Vec<Search> = vec![Box::new(l2_nearest), Box::new(l2_nearest_portable)];
+        #[cfg(target_arch = "x86_64")]
+        for isa in [crate::l2_fused::Isa::Avx512, crate::l2_fused::Isa::Avx2] {
+            if crate::l2_fused::supports(isa) {
+                out.push(Box::new(move |q: &[f64], x: &[f64], d, t| {
+                    Ok(fused(isa, q, x, d, t)?.unwrap())
+                }));
+            }
+        }
+        out
+    }
+
+    #[test]
+    #[cfg(target_arch = "x86_64")]
+    fn the_dispatch_takes_the_widest_kernel() {
+        use crate::l2_fused::{detect, supports, Isa};
+        match detect() {
+            Some(Isa::Avx512) => assert!(supports(Isa::Avx512)),
+            Some(Isa::Avx2) => assert!(supports(Isa::Avx2) && !supports(Isa::Avx512)),
+            None => assert!(!supports(Isa::Avx2) && !supports(Isa::Avx512)),
         }
     }
 
@@ -405,13 +448,15 @@ pub(crate) mod tests {
         // rows 100, 2000 and 2999 are copies of row 5: exact ties
         let r5 = copy_row(&mut x, d, 5, &[100, 2000, 2999]);
         let q = r5.iter().map(|v| v + 1e-3).collect::<Vec<_>>();
-        let (idx, _) = l2_nearest(&q, &x, d, Some(1)).unwrap();
-        assert_eq!(idx, vec![5]);
-        let q = lcg(9, 500 * d);
-        assert_eq!(
-            l2_nearest(&q, &x, d, Some(1)).unwrap(),
-            l2_nearest(&q, &x, d, Some(3)).unwrap()
-        );
+        let q2 = lcg(9, 500 * d);
+        for search in searches() {
+            let (idx, _) = search(&q, &x, d, Some(1)).unwrap();
+            assert_eq!(idx, vec![5]);
+            assert_eq!(
+                search(&q2, &x, d, Some(1)).unwrap(),
+                search(&q2, &x, d, Some(3)).unwrap()
+            );
+        }
     }
 
     #[test]

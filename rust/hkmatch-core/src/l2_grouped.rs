@@ -48,19 +48,30 @@ fn sq_dist(a: &[f64], b: &[f64]) -> f64 {
     s
 }
 
-/// Which distance kernel runs: AVX-512 (FMA, four 8-lane sums) or the portable sums.
-#[derive(Clone, Copy)]
+/// Which distance kernel runs: AVX-512 (FMA, four 8-lane sums), AVX2 with FMA (four
+/// 4-lane sums) or the portable sums. Each computes one fixed order, so within a run
+/// every path gives the same value for the same pair of rows.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
 enum Kernel {
     Portable,
     #[cfg(target_arch = "x86_64")]
     Avx512,
+    #[cfg(target_arch = "x86_64")]
+    Avx2,
 }
 
 impl Kernel {
     fn detect() -> Self {
         #[cfg(target_arch = "x86_64")]
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            return Kernel::Avx512;
+        {
+            if std::arch::is_x86_feature_detected!("avx512f") {
+                return Kernel::Avx512;
+            }
+            if std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma")
+            {
+                return Kernel::Avx2;
+            }
         }
         Kernel::Portable
     }
@@ -73,6 +84,9 @@ impl Kernel {
             // SAFETY: `Avx512` is chosen only when the CPU reports the feature.
             #[cfg(target_arch = "x86_64")]
             Kernel::Avx512 => unsafe { sq_dist_avx512(a, b) },
+            // SAFETY: `Avx2` is chosen only when the CPU reports AVX2 and FMA.
+            #[cfg(target_arch = "x86_64")]
+            Kernel::Avx2 => unsafe { sq_dist_avx2(a, b) },
         }
     }
 
@@ -135,6 +149,47 @@ unsafe fn sq_dist_avx512(a: &[f64], b: &[f64]) -> f64 {
     }
     let s = _mm512_add_pd(_mm512_add_pd(acc[0], acc[1]), _mm512_add_pd(acc[2], acc[3]));
     _mm512_reduce_add_pd(s)
+}
+
+/// [`sq_dist`] with AVX2 and FMA: four running 4-lane sums of fused products, then
+/// one reduction and the tail of fewer than four columns (a fixed order).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn sq_dist_avx2(a: &[f64], b: &[f64]) -> f64 {
+    use std::arch::x86_64::*;
+    let n = a.len().min(b.len());
+    let (pa, pb) = (a.as_ptr(), b.as_ptr());
+    let mut acc = [_mm256_setzero_pd(); 4];
+    let mut i = 0;
+    // SAFETY (all loads): indices below `n`.
+    while i + 16 <= n {
+        for (k, s) in acc.iter_mut().enumerate() {
+            let t = _mm256_sub_pd(
+                _mm256_loadu_pd(pa.add(i + 4 * k)),
+                _mm256_loadu_pd(pb.add(i + 4 * k)),
+            );
+            *s = _mm256_fmadd_pd(t, t, *s);
+        }
+        i += 16;
+    }
+    let mut k = 0;
+    while i + 4 <= n {
+        let t = _mm256_sub_pd(_mm256_loadu_pd(pa.add(i)), _mm256_loadu_pd(pb.add(i)));
+        acc[k] = _mm256_fmadd_pd(t, t, acc[k]);
+        k += 1;
+        i += 4;
+    }
+    let s = _mm256_add_pd(_mm256_add_pd(acc[0], acc[1]), _mm256_add_pd(acc[2], acc[3]));
+    let hi = _mm256_extractf128_pd::<1>(s);
+    let lo = _mm256_castpd256_pd128(s);
+    let h = _mm_add_pd(lo, hi);
+    let mut out = _mm_cvtsd_f64(h) + _mm_cvtsd_f64(_mm_unpackhi_pd(h, h));
+    while i < n {
+        let t = *pa.add(i) - *pb.add(i);
+        out += t * t;
+        i += 1;
+    }
+    out
 }
 
 /// Groups of the rows of `data` (m × d) for [`l2_nearest_grouped`]: the group of
@@ -467,6 +522,36 @@ mod tests {
                 assert!(if k < l { di(c) > own } else { di(c) >= own }, "row {i}");
             }
             assert_eq!(label[i], l as i64);
+        }
+    }
+
+    #[test]
+    fn every_kernel_agrees_with_the_portable_sums() {
+        let mut kernels = vec![Kernel::Portable];
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx512f") {
+                kernels.push(Kernel::Avx512);
+            }
+            if std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma")
+            {
+                kernels.push(Kernel::Avx2);
+            }
+        }
+        assert!(kernels.contains(&Kernel::detect()));
+        for d in 1..=70 {
+            let a = lcg(d as u64, d);
+            let b = lcg(500 + d as u64, d);
+            let want: f64 = a.iter().zip(&b).map(|(x, y)| (x - y) * (x - y)).sum();
+            for &k in &kernels {
+                let got = k.dist(&a, &b);
+                assert!(
+                    (got - want).abs() <= 1e-14 * want.max(1e-300),
+                    "{k:?} d={d}"
+                );
+                assert_eq!(got, k.dist(&a, &b));
+            }
         }
     }
 

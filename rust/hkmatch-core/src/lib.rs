@@ -13,7 +13,7 @@ mod graph;
 pub mod hkm;
 pub mod l2;
 #[cfg(target_arch = "x86_64")]
-mod l2_avx512;
+mod l2_fused;
 pub mod l2_grouped;
 pub mod linf;
 pub mod ordering;
