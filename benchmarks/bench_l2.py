@@ -12,8 +12,8 @@ Timed, medians of ``--repeat`` runs in one process:
 - the grouping (``_core.l2_groups`` with ``m // refine.GROUP_ROWS`` groups, once per
   shape in a match);
 - ``_core.l2_nearest_grouped`` on the grouped rows;
-- the baseline, in the same run: ``_core.l2_nearest``, the blocked (AVX-512 or
-  single-precision GEMM) brute force the refinement used before.
+- the baseline, in the same run: ``_core.l2_nearest``, the blocked (AVX-512 or AVX2
+  fused kernel, else single-precision GEMM) brute force the refinement used before.
 
 Printed: the times, their ratio, and the fraction of identical answers (1 unless
 single-precision near-ties).
