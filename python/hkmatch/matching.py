@@ -330,7 +330,8 @@ def match(
        landmarks, with the HKS block when ``hks``).
     8. Refinement (``refine``, beyond the paper, :mod:`hkmatch.refine`):
        bidirectional ZoomOut spectral upsampling from ``k // 5`` to ``k``
-       eigenpairs (``refine_k`` when given), ``k // 50`` more per iteration (the map back is recovered from ``Cᵀ`` and ``C`` fitted to
+       eigenpairs (``refine_k`` when given), ``k // 50`` more per iteration
+       (the map back is recovered from ``Cᵀ`` and ``C`` fitted to
        both directions), iterated on
        ``refine_vertices`` farthest-point samples of each shape and extended to
        all vertices at the end (a repaired candidate's first functional map
