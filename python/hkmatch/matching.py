@@ -385,11 +385,10 @@ def _match(
         tgt = target if target is source else as_shape(target, "target")
     lm_user = None if auto else _user_landmarks(landmarks, src, tgt)
     with prog.stage("spectrum"):
-        if opt.refine and opt.k_refine > opt.k:
+        kr = opt.refine_schedule(src, tgt)[0]
+        if opt.refine and kr > opt.k:
             # one eigensolve per shape: the first k pairs serve the search and the choice
-            kr = opt.refine_schedule(src, tgt)[0]
-            if kr > opt.k:
-                both_spectra(src, tgt, kr)
+            both_spectra(src, tgt, kr)
         pb = Problem(src, tgt, opt.k, opt.n_times, opt.times)
     with prog.stage("orientation setup"):
         orient = OrientationTest(src, tgt)

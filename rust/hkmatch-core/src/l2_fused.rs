@@ -38,19 +38,12 @@ pub(crate) enum Isa {
 
 /// The best kernel this CPU runs (checked by `is_x86_feature_detected`), if any.
 pub(crate) fn detect() -> Option<Isa> {
-    if std::arch::is_x86_feature_detected!("avx512f") {
-        Some(Isa::Avx512)
-    } else if std::arch::is_x86_feature_detected!("avx2")
-        && std::arch::is_x86_feature_detected!("fma")
-    {
-        Some(Isa::Avx2)
-    } else {
-        None
-    }
+    [Isa::Avx512, Isa::Avx2]
+        .into_iter()
+        .find(|&isa| supports(isa))
 }
 
 /// Whether this CPU runs `isa`.
-#[cfg(test)]
 pub(crate) fn supports(isa: Isa) -> bool {
     match isa {
         Isa::Avx512 => std::arch::is_x86_feature_detected!("avx512f"),

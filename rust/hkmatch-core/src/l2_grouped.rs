@@ -20,6 +20,8 @@
 use rayon::prelude::*;
 
 use crate::error::{invalid, Result};
+#[cfg(target_arch = "x86_64")]
+use crate::l2_fused::Isa;
 use crate::linf::check_points;
 
 /// Queries per parallel task.
@@ -61,17 +63,13 @@ enum Kernel {
 }
 
 impl Kernel {
+    /// The widest kernel the CPU runs (the fused search's feature checks).
     fn detect() -> Self {
         #[cfg(target_arch = "x86_64")]
-        {
-            if std::arch::is_x86_feature_detected!("avx512f") {
-                return Kernel::Avx512;
-            }
-            if std::arch::is_x86_feature_detected!("avx2")
-                && std::arch::is_x86_feature_detected!("fma")
-            {
-                return Kernel::Avx2;
-            }
+        match crate::l2_fused::detect() {
+            Some(Isa::Avx512) => return Kernel::Avx512,
+            Some(Isa::Avx2) => return Kernel::Avx2,
+            None => {}
         }
         Kernel::Portable
     }
@@ -529,14 +527,9 @@ mod tests {
     fn every_kernel_agrees_with_the_portable_sums() {
         let mut kernels = vec![Kernel::Portable];
         #[cfg(target_arch = "x86_64")]
-        {
-            if std::arch::is_x86_feature_detected!("avx512f") {
-                kernels.push(Kernel::Avx512);
-            }
-            if std::arch::is_x86_feature_detected!("avx2")
-                && std::arch::is_x86_feature_detected!("fma")
-            {
-                kernels.push(Kernel::Avx2);
+        for (isa, k) in [(Isa::Avx512, Kernel::Avx512), (Isa::Avx2, Kernel::Avx2)] {
+            if crate::l2_fused::supports(isa) {
+                kernels.push(k);
             }
         }
         assert!(kernels.contains(&Kernel::detect()));
