@@ -68,6 +68,25 @@ def test_match_writes_one_id_per_line(meshes, tmp_path, capsys):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["map.txt"]
 
 
+def test_match_refine_k_reaches_the_pipeline(meshes, tmp_path, monkeypatch):
+    from hkmatch import matching
+
+    seen = []
+    final = matching._final_refinement
+
+    def spy(src, tgt, initial, opt, trusted):
+        seen.append(opt.refine_schedule(src, tgt))
+        return final(src, tgt, initial, opt, trusted)
+
+    monkeypatch.setattr(matching, "_final_refinement", spy)
+    out, rep = tmp_path / "map.npy", tmp_path / "report.json"
+    argv = ["match", meshes["src"], meshes["tgt"], "-o", out, "--k", K_CLI, "--refine-k", "45"]
+    assert run([*argv, "--json", rep, "--quiet"]) == 0
+    assert seen and seen[0] == (45, 6, 1)  # from k // 5 in steps of k // 50 up to 45
+    assert json.loads(rep.read_text())["params"]["refine_k"] == 45
+    assert np.mean(np.load(out) == meshes["truth"]) >= 0.99
+
+
 def test_match_npy_and_json(meshes, tmp_path, capsys):
     out = tmp_path / "map.npy"
     rep = tmp_path / "report.json"
@@ -177,6 +196,10 @@ def _bad_cases(meshes):
         "landmark range": (["match", src, tgt, "--landmark", f"0:{n + 7}"], rf"{n + 7}"),
         "landmark negative": (["match", src, tgt, "--landmark=-1:0"], r"vertex id -1"),
         "k too large": (["match", src, tgt, "--k", str(n + 1)], r"`k`"),
+        "refine-k below k": (
+            ["match", src, tgt, "--k", K_CLI, "--refine-k", "10"],
+            rf"`refine_k` \(10\) must not be smaller than `k` \({K_CLI}\)",
+        ),
         "symmetry missing": (["symmetry", missing], r"missing\.off"),
     }
 
@@ -192,6 +215,7 @@ def _bad_cases(meshes):
         "landmark range",
         "landmark negative",
         "k too large",
+        "refine-k below k",
         "symmetry missing",
     ],
 )

@@ -198,6 +198,7 @@ def _cmd_match(args: argparse.Namespace) -> int:
         k=args.k,
         n_times=args.times,
         landmarks=args.landmark or None,
+        refine_k=args.refine_k,
         threads=args.threads,
         progress=not args.quiet,
     )
@@ -366,6 +367,14 @@ def build_parser() -> argparse.ArgumentParser:
         type=_landmark,
         metavar="P:Q",
         help="a known correspondence (repeatable); skips the search",
+    )
+    p.add_argument(
+        "--refine-k",
+        type=int,
+        default=None,
+        metavar="K",
+        help="eigenpairs the final refinement goes up to (default: --k); more is more "
+        "accurate and costs one eigensolve of K pairs per shape",
     )
     p.add_argument("--json", type=Path, help="write a JSON report here")
     _picture_options(p, "--png", "also draw the correspondence into this PNG")
