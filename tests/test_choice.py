@@ -288,3 +288,83 @@ def test_a_repair_cannot_raise_the_bar(monkeypatch):
         pb, None, energies, [0, 1, 2], orient, resolve_flips=True, exclude_identity=False
     )
     assert got.best is repaired
+
+
+def test_geodesic_distortion_against_dijkstra(figure_source, figure_permuted):
+    """Oracle: scipy's Dijkstra on the edge graph, every pair of the points."""
+    from hkmatch.choice import geodesic_distortion
+    from scipy.sparse.csgraph import dijkstra
+
+    S, (T, truth) = figure_source, figure_permuted
+    pts = np.arange(0, S.n_vertices, 97)
+    # a permuted copy mapped exactly keeps every distance
+    assert geodesic_distortion(S, T, truth, pts) == pytest.approx(0.0, abs=1e-12)
+    folded, _ = folded_map(S.V, truth, 1)
+
+    def graph(sh):
+        e = np.concatenate([sh.F[:, [0, 1]], sh.F[:, [1, 2]], sh.F[:, [2, 0]]])
+        w = np.linalg.norm(sh.V[e[:, 0]] - sh.V[e[:, 1]], axis=1)
+        import scipy.sparse as sp
+
+        A = sp.coo_matrix((w, (e[:, 0], e[:, 1])), shape=(sh.n_vertices,) * 2).tocsr()
+        return A.maximum(A.T)
+
+    ds = dijkstra(graph(S), indices=pts)[:, pts] / np.sqrt(S.area)
+    dt = dijkstra(graph(T), indices=folded[pts])[:, folded[pts]] / np.sqrt(T.area)
+    want = float(np.mean(np.abs(ds - dt)))
+    assert want > 0.01  # folding half of the figure over moves its distances
+    assert geodesic_distortion(S, T, folded, pts) == pytest.approx(want, rel=1e-9)
+
+
+def _mirror_ids(V, axis):
+    """The vertex nearest to every vertex's mirror image across the median plane."""
+    from scipy.spatial import cKDTree
+
+    R = V.copy()
+    R[:, axis] = 2 * np.median(V[:, axis]) - R[:, axis]
+    return cKDTree(V).query(R)[1]
+
+
+def test_a_near_tie_is_decided_by_the_geodesic_distortion(
+    monkeypatch, figure_source, figure_permuted
+):
+    """Two oriented candidates within NEAR_TIE in curvature error: the one that keeps
+    the distances wins, and the match is reported as ambiguous (ratio just above 1);
+    a clear curvature difference is left to the curvature."""
+    from types import SimpleNamespace
+
+    import hkmatch.choice as ch
+
+    S, (T, truth) = figure_source, figure_permuted
+    # the figure mirrored across a plane: clearly a different solution, and a bent one,
+    # so the mirror does not keep its distances
+    mirrored = truth[_mirror_ids(S.V, 1)]
+    pb = SimpleNamespace(src=S, tgt=T)
+    orient = SimpleNamespace(query=np.arange(0, S.n_vertices, 11))
+
+    def cand(index, curvature, image):
+        c = ch.Candidate(index, np.eye(2), image)
+        c.first_orientation = c.orientation = 0.95
+        c.curvature_error = curvature
+        return c
+
+    for wrong_curvature, right_wins in ((0.297, True), (0.25, False)):
+        right, wrong = cand(0, 0.300, truth), cand(1, wrong_curvature, mirrored)
+        pool = [wrong, right]
+        monkeypatch.setattr(ch, "evaluate_pool", lambda *a, pool=pool, **k: pool)
+        got = ch.choose(
+            pb,
+            None,
+            np.array([1.0, 1.0]),
+            [0, 1],
+            orient,
+            resolve_flips=True,
+            exclude_identity=False,
+        )
+        assert (got.best is right) is right_wins
+        assert got.runner_up_ratio == pytest.approx(0.300 / wrong_curvature)
+        if right_wins:
+            assert right.distortion == pytest.approx(0.0, abs=1e-12)
+            assert wrong.distortion > 0.01
+        else:  # no near-tie: no distortion measured
+            assert np.isnan(right.distortion) and np.isnan(wrong.distortion)

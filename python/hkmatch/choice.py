@@ -11,7 +11,11 @@ kernel at the resolved scales does not see:
 - the mean-curvature error (:class:`CurvatureTest`, :func:`mean_curvature`): how
   well the map carries the shape of a face, of toes and of thumbs over, as an area
   integral over the source (the same at every resolution); a front/back-turned
-  body preserves orientation but not that.
+  body preserves orientation but not that;
+- for candidates whose curvature errors lie within ``NEAR_TIE`` of the best, the
+  geodesic distortion (:func:`geodesic_distortion`): a swapped arm or pair of legs
+  carries curvature almost as well as the right map, but not the distances between
+  the part and the rest of the body.
 
 A candidate whose orientation score falls below the bar the choice sets (a
 fraction ``ORIENTATION_BAR`` of the pool's best) is often right but for one region
@@ -54,6 +58,7 @@ __all__ = [
     "OrientationTest",
     "choose",
     "evaluate_pool",
+    "geodesic_distortion",
     "mean_curvature",
 ]
 
@@ -81,6 +86,13 @@ CURVATURE_TIME = 2.0
 #: error's spread, stays near 1 %, below the 3-6 % margins between part swaps, at any
 #: resolution
 CURVATURE_SAMPLES = 8192
+#: curvature errors within this fraction of the best count as a near-tie, decided by
+#: the geodesic distortion (:func:`geodesic_distortion`): the coarse maps' own noise
+#: moves the curvature error of one solution by up to about 3 % (a mesh against its
+#: 4x subdivision), so closer calls than that are not decided by the curvature
+NEAR_TIE = 0.03
+#: points of the orientation test among which the geodesic distortion is measured
+DISTORTION_POINTS = 64
 
 
 def _fps(points: np.ndarray, n: int, start: int = 0) -> np.ndarray:
@@ -321,6 +333,8 @@ class Candidate:
         self.first_orientation = 0.0
         #: source vertices whose initial images the refinements fit first (None: all)
         self.trusted: np.ndarray | None = None
+        #: geodesic distortion of the coarse map, measured for near-ties only (else nan)
+        self.distortion = float("nan")
 
     @property
     def from_landmarks(self) -> bool:
@@ -431,6 +445,31 @@ def _repair(
     return True
 
 
+def geodesic_distortion(
+    source: Shape, target: Shape, image: np.ndarray, points: np.ndarray
+) -> float:
+    """Mean ``|d_S(x, y) − d_T(T x, T y)|`` over all pairs of ``points``, in sqrt(area).
+
+    ``image`` is a vertex map indexed by source vertex id (read on ``points``).
+    Edge-graph geodesics (:func:`hkmatch.evaluate.pair_geodesic`, one Dijkstra per
+    point and shape), each shape's in units of the square root of its area.  An
+    isometry has none; a map with an arm or a pair of legs swapped stretches the
+    distances between the swapped part and the rest, which the curvature the part
+    carries does not show.  A mirror image or a front/back-turned body keeps the
+    distances, so this only decides between candidates the orientation test and the
+    curvature already found alike.
+    """
+    from .evaluate import pair_geodesic
+
+    P = len(points)
+    a, b = np.repeat(points, P), np.tile(points, P)
+    threads = _threads.current()
+    ds = pair_geodesic(source, a, b, threads=threads) / np.sqrt(source.area)
+    dt = pair_geodesic(target, image[a], image[b], threads=threads) / np.sqrt(target.area)
+    ok = np.isfinite(ds) & np.isfinite(dt)
+    return float(np.mean(np.abs(ds[ok] - dt[ok]))) if ok.any() else float("inf")
+
+
 def _quality(cands: list[Candidate]) -> np.ndarray:
     """Score of each candidate, lower is better: its curvature error over the best.
 
@@ -507,17 +546,29 @@ def choose(
         order_q = np.lexsort((np.arange(len(agree)), e_agree, q))
         ranked = [agree[i] for i in order_q]
         qual = q[order_q]
+        # a near-tie in curvature: the candidate that keeps the distances wins it
+        tied = [c for c, qv in zip(ranked, qual) if qv <= 1.0 + NEAR_TIE]
+        if len(tied) > 1:
+            q = orient.query
+            pts = q[np.linspace(0, len(q) - 1, DISTORTION_POINTS).round().astype(np.int64)]
+            for c in tied:
+                c.distortion = geodesic_distortion(pb.src, pb.tgt, c.refined, pts)
+            win = min(range(len(tied)), key=lambda i: (tied[i].distortion, i))
+            ranked = [tied[win]] + [c for c in ranked if c is not tied[win]]
+            qual = np.concatenate([[qual[win]], np.delete(qual, win)])
     else:
         ranked = sorted(evaluated, key=lambda c: (c.energy, c.index))
         qual = np.array([c.energy for c in ranked])
     best = ranked[0]
-    # runner-up: the best-scored candidate whose map is clearly different
+    # runner-up: the best-scored candidate whose map is clearly different; after a
+    # near-tie the ratio of the two curvature errors (>= 1 whichever won)
     Vt = pb.tgt.V_normalized
     ratio = float("nan")
     for c, qv in zip(ranked[1:], qual[1:]):
         gap = Vt[c.refined[orient.query]] - Vt[best.refined[orient.query]]
         sep = float(np.linalg.norm(gap, axis=1).mean())
         if sep > DIFFERENT_SOLUTION:
-            ratio = float(qv / qual[0]) if qual[0] > 0 else float("nan")
+            lo, hi = sorted((float(qual[0]), float(qv)))
+            ratio = hi / lo if lo > 0 else float("nan")
             break
     return Choice(best=best, runner_up_ratio=ratio, evaluated=evaluated, sign=sign)
