@@ -68,21 +68,24 @@ def permuted_copy(V: np.ndarray, F: np.ndarray, seed: int = 1):
     return V2, np.ascontiguousarray(F2), truth
 
 
+def mirror_ids(V: np.ndarray, axis: int) -> np.ndarray:
+    """The vertex nearest to every vertex's mirror image across the median plane of ``axis``."""
+    from scipy.spatial import cKDTree
+
+    R = V.copy()
+    R[:, axis] = 2 * np.median(V[:, axis]) - R[:, axis]
+    return cKDTree(V).query(R)[1]
+
+
 def folded_map(V: np.ndarray, truth: np.ndarray, axis: int):
     """A true map with one half folded over: ``(map, kept)``.
 
     Vertices with ``V[:, axis]`` below its median keep ``truth`` (``kept``); the others
-    take the image of their mirror across that median plane, a locally
-    orientation-reversing, consistently wrong map.
+    take the image of their mirror across that median plane (:func:`mirror_ids`), a
+    locally orientation-reversing, consistently wrong map.
     """
-    from scipy.spatial import cKDTree
-
-    med = np.median(V[:, axis])
-    kept = V[:, axis] < med
-    R = V.copy()
-    R[:, axis] = 2 * med - R[:, axis]
-    _, fold = cKDTree(V).query(R)
-    return np.where(kept, truth, truth[fold]), kept
+    kept = V[:, axis] < np.median(V[:, axis])
+    return np.where(kept, truth, truth[mirror_ids(V, axis)]), kept
 
 
 def random_rotation(seed: int = 0) -> np.ndarray:

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import scipy.sparse.linalg as spla
 import trimesh
-from conftest import bumpy_sphere, folded_map, icosphere
+from conftest import bumpy_sphere, folded_map, icosphere, mirror_ids
 from hkmatch import Shape
 from hkmatch.choice import (
     CURVATURE_TIME,
@@ -293,6 +293,7 @@ def test_a_repair_cannot_raise_the_bar(monkeypatch):
 def test_geodesic_distortion_against_dijkstra(figure_source, figure_permuted):
     """Oracle: scipy's Dijkstra on the edge graph, every pair of the points."""
     from hkmatch.choice import geodesic_distortion
+    from hkmatch.evaluate import _edge_graph
     from scipy.sparse.csgraph import dijkstra
 
     S, (T, truth) = figure_source, figure_permuted
@@ -301,28 +302,11 @@ def test_geodesic_distortion_against_dijkstra(figure_source, figure_permuted):
     assert geodesic_distortion(S, T, truth, pts) == pytest.approx(0.0, abs=1e-12)
     folded, _ = folded_map(S.V, truth, 1)
 
-    def graph(sh):
-        e = np.concatenate([sh.F[:, [0, 1]], sh.F[:, [1, 2]], sh.F[:, [2, 0]]])
-        w = np.linalg.norm(sh.V[e[:, 0]] - sh.V[e[:, 1]], axis=1)
-        import scipy.sparse as sp
-
-        A = sp.coo_matrix((w, (e[:, 0], e[:, 1])), shape=(sh.n_vertices,) * 2).tocsr()
-        return A.maximum(A.T)
-
-    ds = dijkstra(graph(S), indices=pts)[:, pts] / np.sqrt(S.area)
-    dt = dijkstra(graph(T), indices=folded[pts])[:, folded[pts]] / np.sqrt(T.area)
+    ds = dijkstra(_edge_graph(S), indices=pts)[:, pts] / np.sqrt(S.area)
+    dt = dijkstra(_edge_graph(T), indices=folded[pts])[:, folded[pts]] / np.sqrt(T.area)
     want = float(np.mean(np.abs(ds - dt)))
     assert want > 0.01  # folding half of the figure over moves its distances
     assert geodesic_distortion(S, T, folded, pts) == pytest.approx(want, rel=1e-9)
-
-
-def _mirror_ids(V, axis):
-    """The vertex nearest to every vertex's mirror image across the median plane."""
-    from scipy.spatial import cKDTree
-
-    R = V.copy()
-    R[:, axis] = 2 * np.median(V[:, axis]) - R[:, axis]
-    return cKDTree(V).query(R)[1]
 
 
 def test_a_near_tie_is_decided_by_the_geodesic_distortion(
@@ -338,7 +322,7 @@ def test_a_near_tie_is_decided_by_the_geodesic_distortion(
     S, (T, truth) = figure_source, figure_permuted
     # the figure mirrored across a plane: clearly a different solution, and a bent one,
     # so the mirror does not keep its distances
-    mirrored = truth[_mirror_ids(S.V, 1)]
+    mirrored = truth[mirror_ids(S.V, 1)]
     pb = SimpleNamespace(src=S, tgt=T)
     orient = SimpleNamespace(query=np.arange(0, S.n_vertices, 11))
 

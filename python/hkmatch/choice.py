@@ -459,15 +459,25 @@ def geodesic_distortion(
     distances, so this only decides between candidates the orientation test and the
     curvature already found alike.
     """
+    return _distortions(source, target, [image], points)[0]
+
+
+def _distortions(
+    source: Shape, target: Shape, images: list[np.ndarray], points: np.ndarray
+) -> list[float]:
+    """:func:`geodesic_distortion` of every map of ``images``, the source's distances once."""
     from .evaluate import pair_geodesic
 
     P = len(points)
     a, b = np.repeat(points, P), np.tile(points, P)
     threads = _threads.current()
     ds = pair_geodesic(source, a, b, threads=threads) / np.sqrt(source.area)
-    dt = pair_geodesic(target, image[a], image[b], threads=threads) / np.sqrt(target.area)
-    ok = np.isfinite(ds) & np.isfinite(dt)
-    return float(np.mean(np.abs(ds[ok] - dt[ok]))) if ok.any() else float("inf")
+    out = []
+    for image in images:
+        dt = pair_geodesic(target, image[a], image[b], threads=threads) / np.sqrt(target.area)
+        ok = np.isfinite(ds) & np.isfinite(dt)
+        out.append(float(np.mean(np.abs(ds[ok] - dt[ok]))) if ok.any() else float("inf"))
+    return out
 
 
 def _quality(cands: list[Candidate]) -> np.ndarray:
@@ -549,10 +559,11 @@ def choose(
         # a near-tie in curvature: the candidate that keeps the distances wins it
         tied = [c for c, qv in zip(ranked, qual) if qv <= 1.0 + NEAR_TIE]
         if len(tied) > 1:
-            q = orient.query
-            pts = q[np.linspace(0, len(q) - 1, DISTORTION_POINTS).round().astype(np.int64)]
-            for c in tied:
-                c.distortion = geodesic_distortion(pb.src, pb.tgt, c.refined, pts)
+            query = orient.query
+            at = np.linspace(0, len(query) - 1, DISTORTION_POINTS).round().astype(np.int64)
+            dist = _distortions(pb.src, pb.tgt, [c.refined for c in tied], query[at])
+            for c, d in zip(tied, dist):
+                c.distortion = d
             win = min(range(len(tied)), key=lambda i: (tied[i].distortion, i))
             ranked = [tied[win]] + [c for c in ranked if c is not tied[win]]
             qual = np.concatenate([[qual[win]], np.delete(qual, win)])
