@@ -20,7 +20,14 @@ import scipy.sparse as sp
 import scipy.sparse.csgraph as csgraph
 import scipy.sparse.linalg as spla
 
-from .laplacian import cotangent_laplacian, degenerate_faces, face_areas, mass_matrix
+from .laplacian import (
+    cotangent_laplacian,
+    degenerate_faces,
+    face_areas,
+    filled_laplacian,
+    hole_loops,
+    mass_matrix,
+)
 
 __all__ = ["InputError", "Shape", "ShapeWarning", "Spectrum", "as_shape"]
 
@@ -556,10 +563,26 @@ class Shape:
                 )
             if self.laplacian_type == "robust":
                 self._derived["lap"] = _robust_laplacian(Vn, self._faces, self._active, self._label)
+            elif self.holes:
+                self._derived["lap"] = filled_laplacian(Vn, self._faces, self.holes)
             else:
                 L, _ = cotangent_laplacian(Vn, self._faces)
                 self._derived["lap"] = (L, mass_matrix(Vn, self._faces))
         return self._derived["lap"]
+
+    @property
+    def holes(self) -> list[np.ndarray]:
+        """The boundary loops that the cotangent Laplacian closes (vertex ids, in order).
+
+        Loops at most :data:`hkmatch.laplacian.HOLE_PERIMETER` sqrt(area) long are
+        holes: :meth:`laplacian` closes each with a fan to a virtual centroid vertex,
+        eliminated again (:func:`hkmatch.laplacian.filled_laplacian`), so the spectrum
+        sees the surface across the hole.  Longer loops are the shape's own boundary
+        and stay open.  ``laplacian="robust"`` closes nothing.
+        """
+        if "holes" not in self._derived:
+            self._derived["holes"] = hole_loops(self.V_normalized, self._faces)
+        return self._derived["holes"]  # type: ignore[no-any-return]
 
     # -- spectrum -------------------------------------------------------------------
     def _cache_key(self, k: int, solver: str = "exact") -> str:
@@ -572,6 +595,8 @@ class Shape:
         h.update(self.F.tobytes())
         if self.laplacian_type != "cotangent":
             h.update(f";laplacian={self.laplacian_type};".encode())
+        if self.laplacian_type == "cotangent" and self.holes:  # closed for the Laplacian
+            h.update(b";holes-filled;")
         if self._modified:  # welded, deduplicated or left-out parts: another computation
             h.update(b";welded;")
             h.update(self._faces.tobytes())
