@@ -234,7 +234,8 @@ def test_repair_maps_a_turned_over_region_from_the_rest(figure_pair, figure_sour
     def err(m):
         return float(geodesic_error(tgt, m[pts], truth[pts]).mean())
 
-    kw = dict(k=K_FIGURE, max_vertices=POOL_REFINE_VERTICES, points=need)
+    # as the pool refines (on its samples only)
+    kw = dict(k=K_FIGURE, max_vertices=POOL_REFINE_VERTICES, points=need, polish=False)
     plain = refine_map(src, tgt, initial, **kw)
     c = Candidate(0, np.eye(2), plain)
     c.orientation = c.first_orientation = orient.score(plain[orient.query])

@@ -181,6 +181,26 @@ def test_descent_matches_numpy_on_spectral_coordinates(figure_source, figure_per
     np.testing.assert_array_equal(got, _core.l2_descend(q, phi_t, nbr, start, threads=3))
 
 
+def test_descent_reads_the_leading_columns_of_wider_data(figure_source, figure_permuted):
+    # refine's iterations descend in the first k_i columns of the whole embedding
+    tgt, _ = figure_permuted
+    phi_s = figure_source.spectrum(40).evecs
+    phi_t = np.ascontiguousarray(tgt.spectrum(40).evecs)
+    nbr = _neighbours(tgt)
+    rng = np.random.default_rng(1)
+    q = np.ascontiguousarray(phi_s[rng.choice(len(phi_s), 500, replace=False), :16])
+    start = rng.integers(0, tgt.n_vertices, 500)
+    got = _core.l2_descend(q, phi_t, nbr, start)
+    np.testing.assert_array_equal(got, _descend_numpy(q, phi_t[:, :16], nbr, start))
+    np.testing.assert_array_equal(got, _descend(q, phi_t, nbr, start))
+    assert not np.array_equal(got, start)
+    with pytest.raises(
+        ValueError,
+        match=r"`data` must have at least as many columns as `query` \(41\), got shape",
+    ):
+        _core.l2_descend(np.zeros((2, 41)), phi_t, nbr, start[:2])
+
+
 def test_descent_rejects_bad_input():
     x = np.zeros((4, 2))
     nbr = np.repeat(np.arange(4)[:, None], 2, axis=1)

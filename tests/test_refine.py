@@ -237,3 +237,49 @@ def test_trusted_must_be_a_mask(figure_source, figure_target, trusted, words):
     ident = np.arange(figure_source.n_vertices)
     with pytest.raises(hkmatch.InputError, match=words):
         refine_map(figure_source, figure_target, ident, k=K_FIGURE, trusted=trusted)
+
+
+def test_subsampled_iterations_polish_their_images_on_the_whole_surface(
+    figure_pair, figure_source, figure_target, monkeypatch
+):
+    """Each iteration's exact search among the samples is followed by a descent on the
+    whole edge graph, which starts at the samples' nearest and ends at least as close."""
+    noisy = _noisy(figure_target, figure_pair.truth, steps=6)
+    calls = []
+    real = refine._descend
+
+    def spy(query, data, nbr, start):
+        got = real(query, data, nbr, start)
+        calls.append((query, data, start, got))
+        return got
+
+    monkeypatch.setattr(refine, "_descend", spy)
+    k, k0, step, mv = K_FIGURE, 10, 8, 600
+    out = refine_map(figure_source, figure_target, noisy, k=k, k0=k0, step=step, max_vertices=mv)
+    n_it = len(range(k0, k, step))  # iterations before the last
+    assert len(calls) == 2 * n_it + 1  # forward and back in each, then the last step
+    sample_t = refine._subsample(figure_target.V, np.arange(figure_target.n_vertices), mv)
+    sample_s = refine._subsample(figure_source.V, np.arange(figure_source.n_vertices), mv)
+    moved = 0
+    for i, (query, data, start, got) in enumerate(calls[:-1]):
+        ki = query.shape[1]
+        assert ki == k0 + step * (i // 2) and data.shape[1] == k  # a prefix, read in place
+        assert np.isin(start, sample_t if i % 2 == 0 else sample_s).all()
+        d_start = np.linalg.norm(data[start, :ki] - query, axis=1)
+        d_got = np.linalg.norm(data[got, :ki] - query, axis=1)
+        assert np.all(d_got <= d_start)
+        moved += int(np.count_nonzero(d_got < d_start))
+    assert moved > 0  # the whole surface has closer vertices than the samples
+    # without the polish (the pool's coarse refinements) only the last step descends
+    calls.clear()
+    kw = dict(k=k, k0=k0, step=step, max_vertices=mv)
+    plain = refine_map(figure_source, figure_target, noisy, polish=False, **kw)
+    assert len(calls) == 1 and not np.array_equal(plain, out)
+    # and the refined map is as good as the one refined on every vertex (measured 0.018 / 0.022)
+    truth = figure_pair.truth
+    pts = hkmatch.evaluate.farthest_point_sampling(figure_source, 256)
+    full = refine_map(figure_source, figure_target, noisy, k=k, k0=k0, step=step)
+    assert (
+        _mean_error(figure_target, out, truth, pts)
+        < _mean_error(figure_target, full, truth, pts) + 0.002
+    )

@@ -79,8 +79,9 @@ def l2_descend(
 ) -> NDArray[np.int64]:
     """Greedy descent from ``start`` (n,) on the graph ``nbr`` (m, w) towards the nearest row.
 
-    Each query moves to the closest of ``nbr[cur]`` while strictly closer (ties to the
-    earlier id in the row); returns where each stopped.
+    Each query (n, d) moves to the closest of ``nbr[cur]`` while strictly closer (ties to
+    the earlier id in the row); returns where each stopped.  ``data`` (m, D) may have
+    more columns than the queries: only its first d are compared.
     """
 
 def heat_kernel_map(

@@ -65,7 +65,8 @@ __all__ = [
 #: how far apart (in units of sqrt(target area)) two solutions' images must lie
 #: on average to count as clearly different solutions for ``runner_up_ratio``
 DIFFERENT_SOLUTION = 0.1
-#: vertices per shape of the coarse refinement of the compared solutions
+#: vertices per shape of the coarse refinement of the compared solutions (images on the
+#: samples only, ``refine_map(polish=False)``: the bars below were measured so)
 POOL_REFINE_VERTICES = 1000
 #: a solution counts as orientation preserving when its orientation score is at
 #: least this fraction of the best score in the pool
@@ -386,6 +387,7 @@ def evaluate_pool(
             k=pb.ss.k,
             max_vertices=POOL_REFINE_VERTICES,
             points=need,
+            polish=False,
         )
         c = Candidate(r, C, ref)
         c.orientation = c.first_orientation = orient.score(ref[orient.query])
@@ -436,6 +438,7 @@ def _repair(
         max_vertices=POOL_REFINE_VERTICES,
         points=need,
         trusted=trusted,
+        polish=False,
     )
     score = orient.score(ref[orient.query])
     if sign * score <= sign * c.orientation:

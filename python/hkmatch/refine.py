@@ -22,7 +22,14 @@ from shrinking the coarse coefficients.
 For large meshes, ``max_vertices`` runs every iteration but the last on that many
 vertices of each shape (spread along a Z-order curve; C is then a weighted least-squares
 fit), and the last step starts every source vertex from the image of its nearest sample
-and descends greedily on the target's edge graph, so no step costs ``n_s x n_t``.
+and descends greedily on the target's edge graph, so no step costs ``n_s x n_t``.  In
+the iterations too, each sample's image is first the nearest of the other shape's
+samples (an exact search, which lets an image move anywhere) and then descends on that
+shape's edge graph to a closer vertex (ends at least as close), so the next fit
+reads images at full resolution: SCAPE every 10th pair, same initial maps, 0.0248 ->
+0.0246 and mesh000 -> mesh037 0.0206 -> 0.0195, for one descent per search
+(``polish``; the pool of :mod:`hkmatch.choice` refines without it: with it, its coarse
+maps changed the choice of two SCAPE pairs, mesh021 -> mesh045 to a flip).
 The searches of the iterations are exact and pruned: from ``GROUPED_FROM`` points
 on, the points are grouped once per shape and a query skips every group whose
 centroid and radius rule it out (:class:`_Rows`).
@@ -147,12 +154,14 @@ class _Rows:
 
 
 def _descend(query: np.ndarray, data: np.ndarray, nbr: np.ndarray, start: np.ndarray) -> np.ndarray:
-    """Greedy descent on the target's edge graph towards the nearest row of ``data``.
+    """Greedy descent on a shape's edge graph towards the nearest row of ``data``.
 
-    ``nbr`` is ``(n_t, d)`` int64: the neighbours of every target vertex, padded with
-    the vertex itself.  Each query moves from ``start`` to its closest neighbour while
-    that is closer; at the last ``k`` the embedding varies slowly on the scale of an
-    edge, so this finds the nearest neighbour that a full search finds, locally.  The
+    ``nbr`` is ``(n, d)`` int64: the neighbours of every vertex, padded with the vertex
+    itself.  ``data`` may have more columns than ``query``: only its leading ones are
+    compared (read in place, so a prefix of an embedding is not copied).  Each query
+    moves from ``start`` to its closest neighbour while that is closer; at the last
+    ``k`` the embedding varies slowly on the scale of an edge, so this finds the
+    nearest neighbour that a full search finds, locally.  The
     Rust core's ``l2_descend`` (queries in parallel on the thread budget of the
     enclosing ``match(threads=...)``).
     """
@@ -160,7 +169,7 @@ def _descend(query: np.ndarray, data: np.ndarray, nbr: np.ndarray, start: np.nda
         return np.zeros(0, dtype=np.int64)
     return _core.l2_descend(
         np.ascontiguousarray(query, dtype=np.float64),
-        np.ascontiguousarray(data, dtype=np.float64),
+        data if data.flags.c_contiguous else np.ascontiguousarray(data, dtype=np.float64),
         np.ascontiguousarray(nbr, dtype=np.int64),
         np.ascontiguousarray(start, dtype=np.int64),
         threads=_threads.current(),
@@ -187,7 +196,7 @@ def _from_samples(
     ki = C.shape[0]
     _, near = cKDTree(source.V[sample]).query(source.V[final], workers=workers)
     start = data.nearest(phi_s[sample, :ki] @ C, ki)[near]
-    return _descend(phi_s[final, :ki] @ C, phi_t[:, :ki], _neighbours(target), start)
+    return _descend(phi_s[final, :ki] @ C, phi_t, _neighbours(target), start)
 
 
 def _neighbours(shape: Shape) -> np.ndarray:
@@ -308,6 +317,7 @@ def refine_map(
     points: Any = None,
     bidirectional: bool = True,
     trusted: Any = None,
+    polish: bool = True,
 ) -> np.ndarray:
     """Refine a vertex map between near-isometric shapes with ZoomOut.
 
@@ -348,6 +358,11 @@ def refine_map(
         recovered).  Default: all.  :mod:`hkmatch.choice` passes the regions where
         a map preserves the orientation, so that a limb or a side the initial map
         turned over is mapped from the rest of the body.
+    polish : bool
+        With ``max_vertices``: after each iteration's exact search among the other
+        shape's samples, descend on its whole edge graph to a closer vertex (default;
+        see the module docs).  :mod:`hkmatch.choice` turns it off for the pool's coarse
+        refinements, whose maps its bars were measured on.
 
     Returns
     -------
@@ -422,8 +437,9 @@ def refine_map(
         if trust.all():
             trust = None
 
-    phi_s = source.spectrum(k).evecs
-    phi_t = target.spectrum(k).evecs
+    # row-major: the descents read every prefix of the columns in place
+    phi_s = np.ascontiguousarray(source.spectrum(k).evecs)
+    phi_t = np.ascontiguousarray(target.spectrum(k).evecs)
     mass = source.laplacian()[1].diagonal()
 
     out = T0.copy()
@@ -491,9 +507,16 @@ def refine_map(
                     C_back = _fit(phi_t[data_it, :ki], phi_s[T_back, :ki], w_back, subsampled)
                 C = 0.5 * (C + C_back.T)
             if not last:
-                T = fwd.nearest(phi_s[sample, :ki] @ C, ki)
+                q_fwd = phi_s[sample, :ki] @ C
+                T = fwd.nearest(q_fwd, ki)
+                polished = subsampled and polish
+                if polished:  # from the samples' nearest onto the whole surface
+                    T = _descend(q_fwd, phi_t, _neighbours(target), T)
                 if bwd is not None:
-                    T_back = bwd.nearest(phi_t[data_it, :ki] @ C.T, ki)
+                    q_bwd = phi_t[data_it, :ki] @ C.T
+                    T_back = bwd.nearest(q_bwd, ki)
+                    if polished:
+                        T_back = _descend(q_bwd, phi_s, _neighbours(source), T_back)
             elif not subsampled:
                 out[final] = fwd.nearest(phi_s[final, :ki] @ C, ki)  # data_it is data
             else:

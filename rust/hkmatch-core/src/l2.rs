@@ -219,8 +219,31 @@ pub fn l2_descend(
     start: &[i64],
     threads: Option<usize>,
 ) -> Result<Vec<i64>> {
+    l2_descend_strided(query, data, d, d, nbr, width, start, threads)
+}
+
+/// [`l2_descend`] towards the nearest row of the first `d` columns of `data`, whose
+/// rows hold `stride ≥ d` values: the leading columns of a spectral embedding without
+/// copying them out (ZoomOut's iterations read growing prefixes of one embedding).
+#[allow(clippy::too_many_arguments)]
+pub fn l2_descend_strided(
+    query: &[f64],
+    data: &[f64],
+    d: usize,
+    stride: usize,
+    nbr: &[i64],
+    width: usize,
+    start: &[i64],
+    threads: Option<usize>,
+) -> Result<Vec<i64>> {
     let n = check_points("query", query, d)?;
-    let m = check_points("data", data, d)?;
+    if stride < d {
+        return Err(invalid(
+            "data",
+            format!("must have at least as many columns as `query` ({d}), got {stride}"),
+        ));
+    }
+    let m = check_points("data", data, stride)?;
     if width == 0 || nbr.len() != m * width {
         return Err(invalid(
             "nbr",
@@ -247,10 +270,10 @@ pub fn l2_descend(
             for _ in 0..MAX_STEPS {
                 let row = &nbr[at * width..(at + 1) * width];
                 let mut best = row[0] as usize;
-                let mut bd = sq_dist(q, &data[best * d..(best + 1) * d]);
+                let mut bd = sq_dist(q, &data[best * stride..best * stride + d]);
                 for &j in &row[1..] {
                     let j = j as usize;
-                    let dd = sq_dist(q, &data[j * d..(j + 1) * d]);
+                    let dd = sq_dist(q, &data[j * stride..j * stride + d]);
                     if dd < bd {
                         bd = dd;
                         best = j;
@@ -409,6 +432,21 @@ pub(crate) mod tests {
             let got = l2_descend(&query, &data, 2, &path(m), 3, &start, t).unwrap();
             assert_eq!(got, vec![17, 4, 49]);
         }
+    }
+
+    #[test]
+    fn strided_descent_reads_only_the_leading_columns() {
+        // the second column pulls every query to row 0, but only the first is compared
+        let m = 50;
+        let data: Vec<f64> = (0..m).flat_map(|i| [i as f64, 1e3 * i as f64]).collect();
+        let query = vec![17.2, 3.6, 60.0];
+        let got = l2_descend_strided(&query, &data, 1, 2, &path(m), 3, &[0, 49, 3], None).unwrap();
+        assert_eq!(got, vec![17, 4, 49]);
+        let e = l2_descend_strided(&query, &data, 3, 2, &path(m), 3, &[0], None).unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            "`data` must have at least as many columns as `query` (3), got 2"
+        );
     }
 
     #[test]

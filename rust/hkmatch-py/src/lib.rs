@@ -307,7 +307,9 @@ fn l2_nearest_grouped<'py>(
 /// Parameters
 /// ----------
 /// query : (n, d) float64
-/// data : (m, d) float64
+/// data : (m, D) float64, D >= d
+///     Only the first ``d`` columns are compared (the leading eigenvectors of an
+///     embedding, read in place).
 /// nbr : (m, w) int64
 ///     Graph neighbours of every data row (conventionally itself first, padded with itself).
 /// start : (n,) int64
@@ -329,7 +331,15 @@ fn l2_descend<'py>(
     threads: Option<i64>,
 ) -> PyResult<Bound<'py, PyArray1<i64>>> {
     let threads = core::check_threads(threads).py()?;
-    let (q, x, d) = query_and_data(query, data)?;
+    let q = array::<f64>(query, "query", 2, "(n, d)")?;
+    let x = array::<f64>(data, "data", 2, "(m, D)")?;
+    let (d, stride) = (q.shape()[1], x.shape()[1]);
+    if stride < d {
+        return Err(PyValueError::new_err(format!(
+            "`data` must have at least as many columns as `query` ({d}), got shape {}",
+            shape_str(x.shape())
+        )));
+    }
     let nb = array::<i64>(nbr, "nbr", 2, "(m, w)")?;
     let st = array::<i64>(start, "start", 1, "(n,)")?;
     if nb.shape()[0] != x.shape()[0] {
@@ -342,7 +352,7 @@ fn l2_descend<'py>(
     let width = nb.shape()[1];
     let (qs, xs, ns, ss) = (slice(&q), slice(&x), slice(&nb), slice(&st));
     let out = py
-        .detach(|| core::l2_descend(qs, xs, d, ns, width, ss, threads))
+        .detach(|| core::l2_descend_strided(qs, xs, d, stride, ns, width, ss, threads))
         .py()?;
     Ok(PyArray1::from_vec(py, out))
 }
