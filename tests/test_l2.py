@@ -160,16 +160,20 @@ def _descend_numpy(query, data, nbr, start):
     return cur
 
 
-def test_descent_matches_numpy_on_spectral_coordinates(figure_source, figure_permuted):
-    # the real case: refine's last step, queries from the source's embedding mapped by
-    # the identity functional map, on the target's edge graph, from random starts
-    tgt, truth = figure_permuted
-    phi_s = figure_source.spectrum(40).evecs
+def _descent_case(source, permuted, n, seed, cols=40):
+    """Queries from the source's embedding (the identity functional map, ``cols``
+    columns), the permuted copy's 40-column embedding and edge graph, random starts."""
+    tgt, _ = permuted
+    phi_s = source.spectrum(40).evecs
     phi_t = np.ascontiguousarray(tgt.spectrum(40).evecs)
-    nbr = _neighbours(tgt)
-    rng = np.random.default_rng(0)
-    q = phi_s[rng.choice(len(phi_s), 800, replace=False)]
-    start = rng.integers(0, tgt.n_vertices, 800)
+    rng = np.random.default_rng(seed)
+    q = np.ascontiguousarray(phi_s[rng.choice(len(phi_s), n, replace=False), :cols])
+    return q, phi_t, _neighbours(tgt), rng.integers(0, tgt.n_vertices, n)
+
+
+def test_descent_matches_numpy_on_spectral_coordinates(figure_source, figure_permuted):
+    # the real case: refine's last step, on the target's edge graph, from random starts
+    q, phi_t, nbr, start = _descent_case(figure_source, figure_permuted, 800, 0)
     got = _descend(q, phi_t, nbr, start)
     np.testing.assert_array_equal(got, _descend_numpy(q, phi_t, nbr, start))
     # local minima: no neighbour is closer
@@ -183,13 +187,7 @@ def test_descent_matches_numpy_on_spectral_coordinates(figure_source, figure_per
 
 def test_descent_reads_the_leading_columns_of_wider_data(figure_source, figure_permuted):
     # refine's iterations descend in the first k_i columns of the whole embedding
-    tgt, _ = figure_permuted
-    phi_s = figure_source.spectrum(40).evecs
-    phi_t = np.ascontiguousarray(tgt.spectrum(40).evecs)
-    nbr = _neighbours(tgt)
-    rng = np.random.default_rng(1)
-    q = np.ascontiguousarray(phi_s[rng.choice(len(phi_s), 500, replace=False), :16])
-    start = rng.integers(0, tgt.n_vertices, 500)
+    q, phi_t, nbr, start = _descent_case(figure_source, figure_permuted, 500, 1, cols=16)
     got = _core.l2_descend(q, phi_t, nbr, start)
     np.testing.assert_array_equal(got, _descend_numpy(q, phi_t[:, :16], nbr, start))
     np.testing.assert_array_equal(got, _descend(q, phi_t, nbr, start))
