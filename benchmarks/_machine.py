@@ -1,8 +1,10 @@
-"""Shared helper of the benchmark scripts: what machine the numbers come from."""
+"""Shared helpers of the benchmark scripts: what machine the numbers come from, timed matches."""
 
 from __future__ import annotations
 
 import platform
+import time
+import warnings
 from pathlib import Path
 
 
@@ -16,3 +18,14 @@ def cpu_model() -> str:
     except OSError:
         pass
     return cpu
+
+
+def timed_match(source, target):
+    """``(hkmatch.match(source, target), seconds)`` with the defaults, warnings silenced."""
+    import hkmatch
+
+    t0 = time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        m = hkmatch.match(source, target)
+    return m, time.perf_counter() - t0

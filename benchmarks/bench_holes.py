@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import time
 import warnings
 from pathlib import Path
 
@@ -35,7 +34,7 @@ from hkmatch.groundtruth import load_benchmark
 from hkmatch.shape import Shape
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _machine import cpu_model  # noqa: E402
+from _machine import cpu_model, timed_match  # noqa: E402
 
 #: evaluated points per pair
 POINTS = 1024
@@ -99,11 +98,7 @@ def main() -> None:
         pts = np.unique(gt.source_ids[pick])
         res = []
         for src, tgt in ((S, T), (Sh, Th)):
-            t0 = time.perf_counter()
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                m = hkmatch.match(src, tgt)
-            dt = time.perf_counter() - t0
+            m, dt = timed_match(src, tgt)
             sc = score(S, T, m.map, gt, points=pts).summary()
             res.append((sc["mean"], bool(sc.get("flipped")), dt, float(np.mean(m.map < 0))))
         (e0, f0, t0_, _), (e1, f1, t1, un) = res

@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import time
 import warnings
 from pathlib import Path
 
@@ -33,7 +32,7 @@ from hkmatch.groundtruth import load_benchmark
 from hkmatch.shape import Shape
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _machine import cpu_model  # noqa: E402
+from _machine import cpu_model, timed_match  # noqa: E402
 
 #: the issue's bar: a pair and its subdivision within this much mean error
 BAR = 0.02
@@ -89,11 +88,7 @@ def main() -> None:
         gt = b.ground_truth(si, ti, n_source=S.n_vertices, n_target=T.n_vertices)
         res = []
         for src, tgt in ((S, T), (S4, T4)):
-            t0 = time.perf_counter()
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                m = hkmatch.match(src, tgt)
-            dt = time.perf_counter() - t0
+            m, dt = timed_match(src, tgt)
             # the truth's rows are original vertices: valid ids at both resolutions
             sc = score(src, tgt, m.map, gt).summary()
             res.append((sc["mean"], bool(sc.get("flipped")), dt, src.n_vertices))

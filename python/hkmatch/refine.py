@@ -474,6 +474,10 @@ def refine_map(
     lsq_t = _LeastSquares.of(target, phi_t, data_it, k) if subsampled else None
 
     sizes = list(range(k0, k, step)) + [k]
+    # the iterations' images polished on the whole edge graphs (subsampled only)
+    polished = subsampled and polish
+    nbr_s = _neighbours(source) if polished else None
+    nbr_t = _neighbours(target) if polished else None
     # the iterations alternate small products with the core's searches: one BLAS
     # thread for them (the last step's large product gets the budget back)
     serial = contextlib.ExitStack()
@@ -509,14 +513,13 @@ def refine_map(
             if not last:
                 q_fwd = phi_s[sample, :ki] @ C
                 T = fwd.nearest(q_fwd, ki)
-                polished = subsampled and polish
-                if polished:  # from the samples' nearest onto the whole surface
-                    T = _descend(q_fwd, phi_t, _neighbours(target), T)
+                if nbr_t is not None:  # from the samples' nearest onto the whole surface
+                    T = _descend(q_fwd, phi_t, nbr_t, T)
                 if bwd is not None:
                     q_bwd = phi_t[data_it, :ki] @ C.T
                     T_back = bwd.nearest(q_bwd, ki)
-                    if polished:
-                        T_back = _descend(q_bwd, phi_s, _neighbours(source), T_back)
+                    if nbr_s is not None:
+                        T_back = _descend(q_bwd, phi_s, nbr_s, T_back)
             elif not subsampled:
                 out[final] = fwd.nearest(phi_s[final, :ki] @ C, ki)  # data_it is data
             else:

@@ -21,12 +21,10 @@ import scipy.sparse.csgraph as csgraph
 import scipy.sparse.linalg as spla
 
 from .laplacian import (
-    cotangent_laplacian,
     degenerate_faces,
     face_areas,
     filled_laplacian,
     hole_loops,
-    mass_matrix,
 )
 
 __all__ = ["InputError", "Shape", "ShapeWarning", "Spectrum", "as_shape"]
@@ -563,11 +561,8 @@ class Shape:
                 )
             if self.laplacian_type == "robust":
                 self._derived["lap"] = _robust_laplacian(Vn, self._faces, self._active, self._label)
-            elif self.holes:
+            else:  # the plain cotangent Laplacian when there are no holes
                 self._derived["lap"] = filled_laplacian(Vn, self._faces, self.holes)
-            else:
-                L, _ = cotangent_laplacian(Vn, self._faces)
-                self._derived["lap"] = (L, mass_matrix(Vn, self._faces))
         return self._derived["lap"]
 
     @property
