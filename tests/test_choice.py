@@ -353,3 +353,56 @@ def test_a_near_tie_is_decided_by_the_geodesic_distortion(
             assert wrong.distortion > 0.01
         else:  # no near-tie: no distortion measured
             assert np.isnan(right.distortion) and np.isnan(wrong.distortion)
+
+
+def test_a_contested_call_needs_the_energy_and_the_distortion(
+    monkeypatch, figure_source, figure_permuted
+):
+    """A landmark candidate up to CONTESTED behind the winner in curvature takes its
+    place only when its landmark energy and its geodesic distortion are both lower;
+    the distortions are measured only when the energy lets the contender in."""
+    from types import SimpleNamespace
+
+    import hkmatch.choice as ch
+
+    S, (T, truth) = figure_source, figure_permuted
+    folded, _ = folded_map(S.V, truth, 1)  # half of the figure folded over: distorted
+    pb = SimpleNamespace(src=S, tgt=T)
+    orient = SimpleNamespace(query=np.arange(0, S.n_vertices, 11))
+    assert ch.NEAR_TIE < 0.300 / 0.288 - 1 < ch.CONTESTED < 0.300 / 0.280 - 1
+
+    def run(leader, contender, energies):
+        """``leader``/``contender``: (image, curvature); index 0 leads, 1 contends."""
+        cands = []
+        for index, (image, curvature) in enumerate((leader, contender)):
+            c = ch.Candidate(index, np.eye(2), image)
+            c.first_orientation = c.orientation = 0.95
+            c.curvature_error = curvature
+            cands.append(c)
+        monkeypatch.setattr(ch, "evaluate_pool", lambda *a, **k: cands)
+        got = ch.choose(
+            pb,
+            None,
+            np.asarray(energies, dtype=float),
+            [0, 1],
+            orient,
+            resolve_flips=True,
+            exclude_identity=False,
+        )
+        return got, cands
+
+    # the folded map leads by 4 %; the right one has the lower energy and distortion
+    got, (wrong, right) = run((folded, 0.288), (truth, 0.300), [1.0, 0.9])
+    assert got.best is right
+    assert right.distortion == pytest.approx(0.0, abs=1e-12) and wrong.distortion > 0.01
+    # its energy is higher: the curvature decides, and no distortion is measured
+    got, (wrong, right) = run((folded, 0.288), (truth, 0.300), [1.0, 1.1])
+    assert got.best is wrong
+    assert np.isnan(right.distortion) and np.isnan(wrong.distortion)
+    # more than CONTESTED behind: the curvature decides whatever the energy
+    got, (wrong, right) = run((folded, 0.280), (truth, 0.300), [1.0, 0.9])
+    assert got.best is wrong and np.isnan(right.distortion)
+    # a lower energy alone does not overrule the curvature: the contender distorts more
+    got, (right, wrong) = run((truth, 0.288), (folded, 0.300), [1.0, 0.9])
+    assert got.best is right
+    assert wrong.distortion > right.distortion

@@ -15,7 +15,11 @@ kernel at the resolved scales does not see:
 - for candidates whose curvature errors lie within ``NEAR_TIE`` of the best, the
   geodesic distortion (:func:`geodesic_distortion`): a swapped arm or pair of legs
   carries curvature almost as well as the right map, but not the distances between
-  the part and the rest of the body.
+  the part and the rest of the body;
+- up to ``CONTESTED`` behind the best curvature, a landmark candidate with both a
+  lower landmark energy and a lower geodesic distortion than the winner takes its
+  place (:func:`_contest`): at another resolution the coarse maps' noise puts a
+  swapped arm 3 % ahead in curvature, and two signals that agree overrule it.
 
 A candidate whose orientation score falls below the bar the choice sets (a
 fraction ``ORIENTATION_BAR`` of the pool's best) is often right but for one region
@@ -94,6 +98,14 @@ CURVATURE_SAMPLES = 8192
 NEAR_TIE = 0.03
 #: points of the orientation test among which the geodesic distortion is measured
 DISTORTION_POINTS = 64
+#: a landmark candidate up to this fraction behind the winner in curvature error (twice
+#: the coarse maps' noise, ``NEAR_TIE``) takes its place when the two other signals
+#: both prefer it: a lower landmark energy (the heat kernel's own criterion) and a lower
+#: geodesic distortion.  A swapped arm passes the curvature test a few per cent better
+#: than the right map at one resolution and a few per cent worse at the next; a
+#: front/back-turned body keeps the distances as well as the right map but not the
+#: heat kernel's energy, so neither signal alone may overrule the curvature here
+CONTESTED = 2 * NEAR_TIE
 
 
 def _fps(points: np.ndarray, n: int, start: int = 0) -> np.ndarray:
@@ -483,6 +495,48 @@ def _distortions(
     return out
 
 
+def _distortion_points(orient: OrientationTest) -> np.ndarray:
+    """The ``DISTORTION_POINTS`` points of the orientation test the distortion reads."""
+    query = orient.query
+    at = np.linspace(0, len(query) - 1, DISTORTION_POINTS).round().astype(np.int64)
+    return query[at]  # type: ignore[no-any-return]
+
+
+def _contest(
+    pb: Problem, orient: OrientationTest, ranked: list[Candidate], qual: np.ndarray
+) -> tuple[list[Candidate], np.ndarray]:
+    """The winner ``ranked[0]`` replaced by a contender that energy and distortion prefer.
+
+    Contenders: landmark candidates within ``CONTESTED`` of the best curvature score
+    whose landmark energy is below the winner's (which must be a landmark candidate
+    too: the descriptor candidate has no energy); the one of lowest geodesic distortion
+    takes first place when that is below the winner's.  Distortions are measured only
+    when there is a contender, for it and the winner (and kept from a near-tie).
+    """
+    lead = ranked[0]
+    if not lead.from_landmarks:
+        return ranked, qual
+    rival = [
+        i
+        for i in range(1, len(ranked))
+        if ranked[i].from_landmarks
+        and qual[i] <= 1.0 + CONTESTED
+        and ranked[i].energy < lead.energy
+    ]
+    if not rival:
+        return ranked, qual
+    todo = [c for c in [lead] + [ranked[i] for i in rival] if np.isnan(c.distortion)]
+    if todo:
+        dist = _distortions(pb.src, pb.tgt, [c.refined for c in todo], _distortion_points(orient))
+        for c, d in zip(todo, dist):
+            c.distortion = d
+    win = min(rival, key=lambda i: (ranked[i].distortion, i))
+    if not ranked[win].distortion < lead.distortion:
+        return ranked, qual
+    order = [win] + [i for i in range(len(ranked)) if i != win]
+    return [ranked[i] for i in order], qual[order]
+
+
 def _quality(cands: list[Candidate]) -> np.ndarray:
     """Score of each candidate, lower is better: its curvature error over the best.
 
@@ -562,14 +616,15 @@ def choose(
         # a near-tie in curvature: the candidate that keeps the distances wins it
         tied = [c for c, qv in zip(ranked, qual) if qv <= 1.0 + NEAR_TIE]
         if len(tied) > 1:
-            query = orient.query
-            at = np.linspace(0, len(query) - 1, DISTORTION_POINTS).round().astype(np.int64)
-            dist = _distortions(pb.src, pb.tgt, [c.refined for c in tied], query[at])
+            dist = _distortions(
+                pb.src, pb.tgt, [c.refined for c in tied], _distortion_points(orient)
+            )
             for c, d in zip(tied, dist):
                 c.distortion = d
             win = min(range(len(tied)), key=lambda i: (tied[i].distortion, i))
             ranked = [tied[win]] + [c for c in ranked if c is not tied[win]]
             qual = np.concatenate([[qual[win]], np.delete(qual, win)])
+        ranked, qual = _contest(pb, orient, ranked, qual)
     else:
         ranked = sorted(evaluated, key=lambda c: (c.energy, c.index))
         qual = np.array([c.energy for c in ranked])
