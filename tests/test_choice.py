@@ -395,6 +395,9 @@ def test_a_contested_call_needs_the_energy_and_the_distortion(
     got, (wrong, right) = run((folded, 0.288), (truth, 0.300), [1.0, 0.9])
     assert got.best is right
     assert right.distortion == pytest.approx(0.0, abs=1e-12) and wrong.distortion > 0.01
+    # reported as ambiguous: the ratio to the curvature's choice, though the two maps
+    # differ on half of the figure only (not a clearly different solution)
+    assert got.runner_up_ratio == pytest.approx(0.300 / 0.288)
     # its energy is higher: the curvature decides, and no distortion is measured
     got, (wrong, right) = run((folded, 0.288), (truth, 0.300), [1.0, 1.1])
     assert got.best is wrong
@@ -402,6 +405,7 @@ def test_a_contested_call_needs_the_energy_and_the_distortion(
     # more than CONTESTED behind: the curvature decides whatever the energy
     got, (wrong, right) = run((folded, 0.280), (truth, 0.300), [1.0, 0.9])
     assert got.best is wrong and np.isnan(right.distortion)
+    assert np.isnan(got.runner_up_ratio)  # the curvature's own call: no clearly different map
     # a lower energy alone does not overrule the curvature: the contender distorts more
     got, (right, wrong) = run((truth, 0.288), (folded, 0.300), [1.0, 0.9])
     assert got.best is right

@@ -633,7 +633,15 @@ def choose(
     # near-tie the ratio of the two curvature errors (>= 1 whichever won)
     Vt = pb.tgt.V_normalized
     ratio = float("nan")
-    for c, qv in zip(ranked[1:], qual[1:]):
+    if resolve_flips and qual[0] > qual.min():
+        # the distortion overruled the curvature (a near-tie or a contested call): the
+        # ratio to the curvature's choice, however close the two maps are (a swapped
+        # leg moves too few points to count as clearly different)
+        ranked_rest: list[Candidate] = []
+        ratio = float(qual[0] / qual.min())
+    else:
+        ranked_rest = ranked[1:]
+    for c, qv in zip(ranked_rest, qual[1:]):
         gap = Vt[c.refined[orient.query]] - Vt[best.refined[orient.query]]
         sep = float(np.linalg.norm(gap, axis=1).mean())
         if sep > DIFFERENT_SOLUTION:

@@ -67,10 +67,12 @@ class Match:
     runner_up_ratio : float
         Mean-curvature error (see :func:`match`, step 6) of the best clearly
         different orientation-preserving solution over the chosen one's, >= 1;
-        with ``resolve_flips=False`` the ratio of their energies.  Close to 1:
-        an ambiguous match (a mirror image or a front/back turn fits almost as
-        well).  NaN when there was no
-        alternative (landmarks given).
+        when the geodesic distortion overruled the curvature (a near-tie or a
+        contested call), the ratio of the two candidates' curvature errors,
+        however close their maps; with ``resolve_flips=False`` the ratio of
+        their energies.  Close to 1: an ambiguous match (a mirror image, a
+        front/back turn or a part swap fits almost as well).  NaN when there was
+        no alternative (landmarks given, or no clearly different solution).
     orientation : float
         Orientation consistency of the map in [-1, 1]: +1 preserves the surface
         orientation everywhere, -1 is a mirror image.
