@@ -6,6 +6,7 @@ import warnings
 
 import hkmatch
 import numpy as np
+import pytest
 import scipy.linalg
 from conftest import icosphere
 from hkmatch.laplacian import (
@@ -24,10 +25,10 @@ def _punched(V, F, centre, radius):
     return F[keep]
 
 
-def _shape(V, F):
+def _shape(V, F, **kwargs):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the hole's unreferenced vertices
-        return hkmatch.Shape(V, F)
+        return hkmatch.Shape(V, F, **kwargs)
 
 
 def test_the_boundary_loop_of_a_hole_runs_along_its_edge_in_order():
@@ -112,3 +113,18 @@ def test_shape_closes_its_holes_and_keys_its_cache_apart():
     np.testing.assert_allclose(
         C.laplacian()[0].toarray(), cotangent_laplacian(C.V_normalized, F)[0].toarray()
     )
+
+
+def test_close_holes_false_keeps_every_loop_open():
+    V, F = icosphere(3)
+    Fh = _punched(V, F, V[0], 0.25)
+    S = _shape(V, Fh, close_holes=False)
+    assert S.holes == []
+    np.testing.assert_allclose(
+        S.laplacian()[0].toarray(), cotangent_laplacian(S.V_normalized, Fh)[0].toarray()
+    )
+    # the plain computation: the key of the open surface, not of the closed one
+    assert S._cache_key(10) != _shape(V, Fh)._cache_key(10)
+    for bad in (0, "yes", None):
+        with pytest.raises(hkmatch.InputError, match="`close_holes` must be True or False"):
+            hkmatch.Shape(V, F, close_holes=bad)

@@ -159,6 +159,10 @@ class Shape:
         Laplacian on needle triangles and non-manifold meshes.
     eigensolver : {"auto", "fast", "exact"}, optional
         The default ``solver`` of :meth:`spectrum` for this shape.
+    close_holes : bool
+        Close small holes for the cotangent Laplacian (default; see :attr:`holes`).
+        False keeps every boundary loop open (Neumann conditions), for a shape
+        whose small boundary loops are real openings.
 
     Attributes
     ----------
@@ -202,7 +206,10 @@ class Shape:
       test uses; non-orientable components are reported;
     - *non-manifold* edges and vertices need no change: the cotangent
       Laplacian sums the weights of every incident triangle;
-    - *boundaries and holes* get natural (Neumann) boundary conditions.
+    - *small holes* (boundary loops at most
+      :data:`hkmatch.laplacian.HOLE_PERIMETER` sqrt(area) long) are closed for
+      the cotangent Laplacian (:attr:`holes`; ``close_holes=False`` keeps them
+      open); longer *boundaries* get natural (Neumann) boundary conditions.
     """
 
     def __init__(
@@ -216,6 +223,7 @@ class Shape:
         min_component_area: float = 0.01,
         laplacian: str = "cotangent",
         eigensolver: str | None = None,
+        close_holes: bool = True,
     ) -> None:
         label = label or name or "shape"
         self._label = label
@@ -238,6 +246,9 @@ class Shape:
                 f"`laplacian` must be one of {', '.join(map(repr, _LAPLACIANS))}, got {laplacian!r}"
             )
         self.laplacian_type = laplacian
+        if not isinstance(close_holes, (bool, np.bool_)):
+            raise InputError(f"`close_holes` must be True or False, got {close_holes!r}")
+        self.close_holes = bool(close_holes)
         if eigensolver is not None and eigensolver not in _SOLVERS:
             raise InputError(
                 f"`eigensolver` must be one of {', '.join(map(repr, _SOLVERS))}, "
@@ -573,10 +584,12 @@ class Shape:
         holes: :meth:`laplacian` closes each with a fan to a virtual centroid vertex,
         eliminated again (:func:`hkmatch.laplacian.filled_laplacian`), so the spectrum
         sees the surface across the hole.  Longer loops are the shape's own boundary
-        and stay open.  ``laplacian="robust"`` closes nothing.
+        and stay open.  ``laplacian="robust"`` closes nothing, and ``close_holes=False``
+        keeps every loop open (an empty list: the plain cotangent Laplacian).
         """
         if "holes" not in self._derived:
-            self._derived["holes"] = hole_loops(self.V_normalized, self._faces)
+            loops = hole_loops(self.V_normalized, self._faces) if self.close_holes else []
+            self._derived["holes"] = loops
         return self._derived["holes"]  # type: ignore[no-any-return]
 
     # -- spectrum -------------------------------------------------------------------
