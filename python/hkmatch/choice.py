@@ -502,6 +502,23 @@ def _distortion_points(orient: OrientationTest) -> np.ndarray:
     return query[at]  # type: ignore[no-any-return]
 
 
+def _measure_distortions(pb: Problem, orient: OrientationTest, cands: list[Candidate]) -> None:
+    """Set the geodesic distortion of every candidate of ``cands`` that has none yet."""
+    todo = [c for c in cands if np.isnan(c.distortion)]
+    if todo:
+        dist = _distortions(pb.src, pb.tgt, [c.refined for c in todo], _distortion_points(orient))
+        for c, d in zip(todo, dist):
+            c.distortion = d
+
+
+def _to_front(
+    ranked: list[Candidate], qual: np.ndarray, i: int
+) -> tuple[list[Candidate], np.ndarray]:
+    """``ranked`` and its scores ``qual`` with entry ``i`` moved first."""
+    order = [i] + [j for j in range(len(ranked)) if j != i]
+    return [ranked[j] for j in order], qual[order]
+
+
 def _contest(
     pb: Problem, orient: OrientationTest, ranked: list[Candidate], qual: np.ndarray
 ) -> tuple[list[Candidate], np.ndarray]:
@@ -525,16 +542,11 @@ def _contest(
     ]
     if not rival:
         return ranked, qual
-    todo = [c for c in [lead] + [ranked[i] for i in rival] if np.isnan(c.distortion)]
-    if todo:
-        dist = _distortions(pb.src, pb.tgt, [c.refined for c in todo], _distortion_points(orient))
-        for c, d in zip(todo, dist):
-            c.distortion = d
+    _measure_distortions(pb, orient, [lead] + [ranked[i] for i in rival])
     win = min(rival, key=lambda i: (ranked[i].distortion, i))
     if not ranked[win].distortion < lead.distortion:
         return ranked, qual
-    order = [win] + [i for i in range(len(ranked)) if i != win]
-    return [ranked[i] for i in order], qual[order]
+    return _to_front(ranked, qual, win)
 
 
 def _quality(cands: list[Candidate]) -> np.ndarray:
@@ -613,17 +625,13 @@ def choose(
         order_q = np.lexsort((np.arange(len(agree)), e_agree, q))
         ranked = [agree[i] for i in order_q]
         qual = q[order_q]
-        # a near-tie in curvature: the candidate that keeps the distances wins it
+        # a near-tie in curvature: the candidate that keeps the distances wins it (the
+        # tied candidates lead ``ranked``, which is in order of ``qual``)
         tied = [c for c, qv in zip(ranked, qual) if qv <= 1.0 + NEAR_TIE]
         if len(tied) > 1:
-            dist = _distortions(
-                pb.src, pb.tgt, [c.refined for c in tied], _distortion_points(orient)
-            )
-            for c, d in zip(tied, dist):
-                c.distortion = d
+            _measure_distortions(pb, orient, tied)
             win = min(range(len(tied)), key=lambda i: (tied[i].distortion, i))
-            ranked = [tied[win]] + [c for c in ranked if c is not tied[win]]
-            qual = np.concatenate([[qual[win]], np.delete(qual, win)])
+            ranked, qual = _to_front(ranked, qual, win)
         ranked, qual = _contest(pb, orient, ranked, qual)
     else:
         ranked = sorted(evaluated, key=lambda c: (c.energy, c.index))
@@ -637,15 +645,13 @@ def choose(
         # the distortion overruled the curvature (a near-tie or a contested call): the
         # ratio to the curvature's choice, however close the two maps are (a swapped
         # leg moves too few points to count as clearly different)
-        ranked_rest: list[Candidate] = []
         ratio = float(qual[0] / qual.min())
     else:
-        ranked_rest = ranked[1:]
-    for c, qv in zip(ranked_rest, qual[1:]):
-        gap = Vt[c.refined[orient.query]] - Vt[best.refined[orient.query]]
-        sep = float(np.linalg.norm(gap, axis=1).mean())
-        if sep > DIFFERENT_SOLUTION:
-            lo, hi = sorted((float(qual[0]), float(qv)))
-            ratio = hi / lo if lo > 0 else float("nan")
-            break
+        for c, qv in zip(ranked[1:], qual[1:]):
+            gap = Vt[c.refined[orient.query]] - Vt[best.refined[orient.query]]
+            sep = float(np.linalg.norm(gap, axis=1).mean())
+            if sep > DIFFERENT_SOLUTION:
+                lo, hi = sorted((float(qual[0]), float(qv)))
+                ratio = hi / lo if lo > 0 else float("nan")
+                break
     return Choice(best=best, runner_up_ratio=ratio, evaluated=evaluated, sign=sign)

@@ -169,7 +169,7 @@ def _descend(query: np.ndarray, data: np.ndarray, nbr: np.ndarray, start: np.nda
         return np.zeros(0, dtype=np.int64)
     return _core.l2_descend(
         np.ascontiguousarray(query, dtype=np.float64),
-        data if data.flags.c_contiguous else np.ascontiguousarray(data, dtype=np.float64),
+        np.ascontiguousarray(data, dtype=np.float64),  # no copy when it is already
         np.ascontiguousarray(nbr, dtype=np.int64),
         np.ascontiguousarray(start, dtype=np.int64),
         threads=_threads.current(),
