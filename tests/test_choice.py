@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hkmatch
 import numpy as np
 import pytest
 import scipy.sparse.linalg as spla
@@ -277,6 +278,7 @@ def test_a_repair_cannot_raise_the_bar(monkeypatch):
     repaired = cand(1, 0.10, 0.22, 0.49, np.roll(np.arange(n), 7))
     other = cand(2, 0.19, 0.19, 0.65, np.roll(np.arange(n), 19))
     monkeypatch.setattr(ch, "evaluate_pool", lambda *a, **k: [right, repaired, other])
+    monkeypatch.setattr(ch, "orientation_term", lambda *a, **k: None)
     energies = np.array([1.0, 2.0, 3.0])
     got = ch.choose(
         pb, None, energies, [0, 1, 2], orient, resolve_flips=True, exclude_identity=False
@@ -337,6 +339,7 @@ def test_a_near_tie_is_decided_by_the_geodesic_distortion(
         right, wrong = cand(0, 0.300, truth), cand(1, wrong_curvature, mirrored)
         pool = [wrong, right]
         monkeypatch.setattr(ch, "evaluate_pool", lambda *a, pool=pool, **k: pool)
+        monkeypatch.setattr(ch, "orientation_term", lambda *a, **k: None)
         got = ch.choose(
             pb,
             None,
@@ -380,6 +383,7 @@ def test_a_contested_call_needs_the_energy_and_the_distortion(
             c.curvature_error = curvature
             cands.append(c)
         monkeypatch.setattr(ch, "evaluate_pool", lambda *a, **k: cands)
+        monkeypatch.setattr(ch, "orientation_term", lambda *a, **k: None)
         got = ch.choose(
             pb,
             None,
@@ -410,3 +414,84 @@ def test_a_contested_call_needs_the_energy_and_the_distortion(
     got, (right, wrong) = run((truth, 0.288), (folded, 0.300), [1.0, 0.9])
     assert got.best is right
     assert wrong.distortion > right.distortion
+
+
+def test_reorient_turns_a_folded_half_back(figure_pair, figure_source, figure_target):
+    """The pool's last repair (:func:`hkmatch.choice._reorient`): orientation-aware
+    refinement from the whole initial map, kept only when it scores better."""
+    from conftest import K_FIGURE
+    from hkmatch import geodesic_error
+    from hkmatch.choice import POOL_REFINE_VERTICES, Candidate, _reorient, orientation_term
+    from hkmatch.evaluate import farthest_point_sampling
+    from hkmatch.propagation import Problem
+    from hkmatch.refine import refine_map
+
+    src, tgt, truth = figure_source, figure_target, figure_pair.truth
+    initial, _ = folded_map(src.V, truth, 1)
+    pb = Problem(src, tgt, K_FIGURE, 16, None)
+    orient = OrientationTest(src, tgt)
+    curv = CurvatureTest(src, tgt, pb.ss)
+    need = np.union1d(orient.query, curv.points)
+    term = orientation_term(pb, 1)
+    pts = farthest_point_sampling(src, 256)
+    kw = dict(k=K_FIGURE, max_vertices=POOL_REFINE_VERTICES, points=need, polish=False)
+    plain = refine_map(src, tgt, initial, **kw)
+    c = Candidate(0, np.eye(2), plain)
+    c.orientation = orient.score(plain[orient.query])
+    c.trusted = np.ones(src.n_vertices, dtype=bool)
+    assert c.orientation < 0.9
+    # better oriented but carrying the curvature worse (than a perfect 0): left alone
+    c.curvature_error = 0.0
+    assert _reorient(pb, c, initial, orient, curv, need, term) is False
+    assert c.term is None and c.trusted is not None
+    np.testing.assert_array_equal(c.refined, plain)
+    c.curvature_error = curv.score(plain)
+    assert _reorient(pb, c, initial, orient, curv, need, term) is True
+    assert c.orientation > 0.99 and c.trusted is None and c.term is term
+    assert float(geodesic_error(tgt, c.refined[pts], truth[pts]).mean()) < 0.005
+    assert c.curvature_error == pytest.approx(curv.score(c.refined))
+    # a better-oriented map is left alone
+    ok = Candidate(1, np.eye(2), truth.copy())
+    ok.orientation = 1.0
+    assert _reorient(pb, ok, initial, orient, curv, need, term) is False
+    np.testing.assert_array_equal(ok.refined, truth)
+    # the mirror wanted (symmetry()): the term's sign is -1; no flips: no term
+    assert orientation_term(pb, -1).sign == -1
+    assert orientation_term(pb, 0) is None
+
+
+def test_the_final_refinement_carries_the_winners_orientation_term(
+    figure_source, figure_target, monkeypatch
+):
+    """A winner whose coarse map the orientation term made (``Candidate.term``) is
+    refined with it; otherwise, and with landmarks given, the final refinement is plain."""
+    import hkmatch.choice as ch
+    from hkmatch import matching
+    from hkmatch.refine import OrientationTerm
+
+    seen = []
+    real = matching.refine_map
+
+    def spy(*args, **kwargs):
+        seen.append(kwargs.get("orientation"))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(matching, "refine_map", spy)
+    m = hkmatch.match(figure_source, figure_target)
+    assert seen == [None]
+    made = []
+    real_choose = ch.choose
+
+    def reoriented(pb, *args, **kwargs):
+        got = real_choose(pb, *args, **kwargs)
+        got.best.term = ch.orientation_term(pb, got.sign)
+        made.append(got.best.term)
+        return got
+
+    monkeypatch.setattr(matching, "choose", reoriented)
+    seen.clear()
+    hkmatch.match(figure_source, figure_target)
+    assert isinstance(made[0], OrientationTerm) and seen[0] is made[0]
+    seen.clear()
+    hkmatch.match(figure_source, figure_target, landmarks=m.landmarks)
+    assert seen == [None]

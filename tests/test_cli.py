@@ -74,9 +74,9 @@ def test_match_refine_k_reaches_the_pipeline(meshes, tmp_path, monkeypatch):
     seen = []
     final = matching._final_refinement
 
-    def spy(src, tgt, initial, opt, trusted):
+    def spy(src, tgt, initial, opt, trusted, term=None):
         seen.append(opt.refine_schedule(src, tgt))
-        return final(src, tgt, initial, opt, trusted)
+        return final(src, tgt, initial, opt, trusted, term)
 
     monkeypatch.setattr(matching, "_final_refinement", spy)
     out, rep = tmp_path / "map.npy", tmp_path / "report.json"

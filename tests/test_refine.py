@@ -283,3 +283,76 @@ def test_subsampled_iterations_polish_their_images_on_the_whole_surface(
         _mean_error(figure_target, out, truth, pts)
         < _mean_error(figure_target, full, truth, pts) + 0.002
     )
+
+
+def _random_term(sign: int, d: int = 3, k: int = 6, seed: int = 0) -> refine.OrientationTerm:
+    rng = np.random.default_rng(seed)
+    return refine.OrientationTerm(
+        rng.standard_normal((d, k, k)), rng.standard_normal((d, k, k)), sign
+    )
+
+
+@pytest.mark.parametrize("sign", [1, -1])
+def test_orientation_term_matches_its_dense_oracle(sign):
+    term = _random_term(sign)
+    C = np.random.default_rng(1).standard_normal((5, 5))  # a leading 5 x 5 block of K = 6
+    fast = term.apply(C)
+    np.testing.assert_allclose(fast, refine._oriented_dense(C, term), rtol=0, atol=1e-5)
+    # and it is the minimiser: lower objective than the fit it started from
+    Os, Ot = term.source[:, :5, :5], term.target[:, :5, :5]
+    mu = refine._orientation_mu(Os)
+
+    def objective(X):
+        return float(
+            np.sum((X - C) ** 2)
+            + mu * sum(np.sum((X @ t - sign * s @ X) ** 2) for s, t in zip(Os, Ot))
+        )
+
+    assert objective(fast) < objective(C)
+    assert not np.allclose(fast, C)
+
+
+def test_orientation_term_keeps_a_map_that_commutes():
+    """The identity commutes with a shape's own operators (sign +1): nothing moves; the
+    same operators with sign -1 (a mirror is wanted) pull it away."""
+    ops = np.random.default_rng(2).standard_normal((4, 7, 7))
+    keep = refine.OrientationTerm(ops, ops.copy(), 1)
+    np.testing.assert_allclose(keep.apply(np.eye(7)), np.eye(7), atol=1e-12)
+    flip = refine.OrientationTerm(ops, ops.copy(), -1)
+    assert np.abs(flip.apply(np.eye(7)) - np.eye(7)).max() > 1e-3
+
+
+def test_orientation_term_bad_input(figure_source, figure_target):
+    with pytest.raises(hkmatch.InputError, match=r"two \(d, K, K\) arrays of one shape"):
+        refine.OrientationTerm(np.zeros((2, 4, 4)), np.zeros((2, 5, 5)), 1)
+    with pytest.raises(hkmatch.InputError, match="sign must be \\+1 or -1, got 0"):
+        refine.OrientationTerm(np.zeros((2, 4, 4)), np.zeros((2, 4, 4)), 0)
+    ident = np.arange(figure_source.n_vertices)
+    with pytest.raises(hkmatch.InputError, match="`orientation` must be an hkmatch.refine"):
+        refine_map(figure_source, figure_target, ident, k=K_FIGURE, orientation=(1, 2, 3))
+
+
+def test_orientation_aware_refinement_turns_a_folded_half_back(
+    figure_pair, figure_source, figure_target
+):
+    """A true map with one half folded over: plain ZoomOut keeps a turned-over region
+    (measured: orientation 0.76, error 0.024), orientation-aware it is gone (1.00,
+    0.003); the true map stays the true map either way."""
+    from hkmatch.choice import OrientationTest, orientation_term
+    from hkmatch.propagation import Problem
+
+    src, tgt, truth = figure_source, figure_target, figure_pair.truth
+    initial, _ = folded_map(src.V, truth, 1)
+    term = orientation_term(Problem(src, tgt, K_FIGURE, 16, None), 1)
+    assert term is not None and term.k == K_FIGURE // 2 and term.sign == 1
+    orient = OrientationTest(src, tgt)
+    pts = hkmatch.evaluate.farthest_point_sampling(src, 256)
+    kw = dict(k=K_FIGURE, max_vertices=1000, polish=False)
+    plain = refine_map(src, tgt, initial, **kw)
+    turned = refine_map(src, tgt, initial, orientation=term, **kw)
+    assert orient.score(plain[orient.query]) < 0.9
+    assert _mean_error(tgt, plain, truth, pts) > 0.015
+    assert orient.score(turned[orient.query]) > 0.99
+    assert _mean_error(tgt, turned, truth, pts) < 0.005
+    kept = refine_map(src, tgt, truth, orientation=term, **kw)
+    assert _mean_error(tgt, kept, truth, pts) < 0.005

@@ -28,9 +28,14 @@ map decided there.  Such a candidate is refined again with that first map
 fitted only on the cells of the orientation test that preserve the orientation
 (:func:`_repair`), up to ``REPAIR_ROUNDS`` times, each round from the cells the
 previous one left oriented; it keeps the new map while that scores better, and
-the final refinement then trusts the same cells.  The bar stays where the
-unrepaired pool put it, so a repair can only let a candidate in, never push
-another out.
+the final refinement then trusts the same cells.  Then once more by the
+orientation-aware refinement (:func:`_reorient`: ZoomOut whose fits on the lower
+half of the spectrum commute with the orientation operators of the shapes' wave
+kernel signatures, :class:`hkmatch.refine.OrientationTerm`), which turns a locally
+mirrored lower leg or head back where the trusted cells cannot; the better-oriented
+map is kept.  The bar stays where the unrepaired pool put it, so a repair can only
+let a candidate in, never push another out.  A winner whose map the orientation
+term made is refined with the same term in :func:`hkmatch.match`'s final step.
 
 Beside the landmark sets the pool holds one landmark-free candidate: the
 orientation-aware functional map that carries the shapes' wave kernel signatures
@@ -52,7 +57,7 @@ from scipy.spatial import cKDTree
 
 from . import _threads, fmap
 from .propagation import Problem, pointwise
-from .refine import _subsample, read_rows, refine_map
+from .refine import OrientationTerm, _subsample, read_rows, refine_map
 from .shape import Shape, Spectrum, outward_normals
 
 __all__ = [
@@ -64,6 +69,7 @@ __all__ = [
     "evaluate_pool",
     "geodesic_distortion",
     "mean_curvature",
+    "orientation_term",
 ]
 
 #: how far apart (in units of sqrt(target area)) two solutions' images must lie
@@ -106,6 +112,28 @@ DISTORTION_POINTS = 64
 #: front/back-turned body keeps the distances as well as the right map but not the
 #: heat kernel's energy, so neither signal alone may overrule the curvature here
 CONTESTED = 2 * NEAR_TIE
+
+
+def orientation_term(pb: Problem, sign: int) -> OrientationTerm | None:
+    """The orientation term of the pool's last repair (sign 0: None).
+
+    The orientation operators of both shapes' wave kernel signatures
+    (:func:`hkmatch.fmap.wave_kernel_signature`, the landmark-free candidate's
+    descriptors: intrinsic, defined everywhere, varying along every limb) on the lower
+    half of the spectrum, ``k // 2`` eigenpairs.
+    """
+    if not sign:
+        return None
+    ws, wt = _wks(pb)
+    Os, Ot = fmap.descriptor_operators(
+        pb.src, pb.tgt, pb.ss, pb.ts, ws, wt, max(pb.ss.k // 2, min(fmap.FIT_K, pb.ss.k))
+    )
+    half = max(2, pb.ss.k // 2)
+    return OrientationTerm(Os[:, :half, :half], Ot[:, :half, :half], 1 if sign > 0 else -1)
+
+
+def _wks(pb: Problem) -> tuple[np.ndarray, np.ndarray]:
+    return fmap.wave_kernel_signature(pb.ss), fmap.wave_kernel_signature(pb.ts)
 
 
 def _fps(points: np.ndarray, n: int, start: int = 0) -> np.ndarray:
@@ -348,6 +376,9 @@ class Candidate:
         self.trusted: np.ndarray | None = None
         #: geodesic distortion of the coarse map, measured for near-ties only (else nan)
         self.distortion = float("nan")
+        #: the orientation term its coarse map was refined with (:func:`_reorient`; the
+        #: final refinement then carries it too), else None
+        self.term: OrientationTerm | None = None
 
     @property
     def from_landmarks(self) -> bool:
@@ -385,8 +416,7 @@ def evaluate_pool(
     )
     fits = list(zip(pool, Cs))
     if descriptors and orientation:
-        ws = fmap.wave_kernel_signature(pb.ss)
-        wt = fmap.wave_kernel_signature(pb.ts)
+        ws, wt = _wks(pb)
         C = fmap.fit_descriptors(pb.src, pb.tgt, pb.ss, pb.ts, ws, wt, orientation=orientation)
         fits.append((-1, C))
     out, initials = [], []
@@ -409,11 +439,15 @@ def evaluate_pool(
         # a candidate the choice would reject for its orientation gets a second chance:
         # refined again from the regions where it does preserve the orientation
         top = max(orientation * c.orientation for c in out)
+        term = None  # the orientation term, built when a candidate first needs it
         for c, initial in zip(out, initials):
             if 0 < orientation * c.orientation < ORIENTATION_BAR * top:
                 for _ in range(REPAIR_ROUNDS):
                     if not _repair(pb, c, initial, orient, curv, need, orientation):
                         break
+                term = term or orientation_term(pb, orientation)
+                if term is not None:
+                    _reorient(pb, c, initial, orient, curv, need, term)
     return out
 
 
@@ -457,6 +491,50 @@ def _repair(
         return False
     c.refined, c.orientation, c.trusted = ref, score, trusted
     c.curvature_error = curv.score(ref)
+    return True
+
+
+def _reorient(
+    pb: Problem,
+    c: Candidate,
+    initial: np.ndarray,
+    orient: OrientationTest,
+    curv: CurvatureTest,
+    need: np.ndarray,
+    term: OrientationTerm,
+) -> bool:
+    """Refine ``c`` again from its whole initial map, orientation-aware (``term``).
+
+    Where a lower leg or the head came out mirrored front to back, the trusted cells of
+    :func:`_repair` leave too little around it to fit the part from the rest; the
+    orientation term turns it back (SCAPE mesh021 -> mesh045 at 4x subdivision: the
+    right candidate's score 0.59 -> 0.85, past the bar of 0.64).  The candidate takes the
+    new map (trusting every vertex again, and the term for its final refinement) when
+    its orientation score is better than the best so far and its curvature error is no
+    worse, and the result says whether it did.  Orientation alone would let a wrong map
+    in that the term merely pushed over the bar (tosca_r cat10 -> cat3: a part swap at
+    0.63 -> 0.70 against a bar of 0.69, its curvature error 0.239 -> 0.254, and chosen:
+    0.042 -> 0.165); a part that was turned over carries the curvature better once
+    turned back (mesh021 -> mesh045 at 50k: 0.391 -> 0.380).
+    """
+    ref = refine_map(
+        pb.src,
+        pb.tgt,
+        initial,
+        k=pb.ss.k,
+        max_vertices=POOL_REFINE_VERTICES,
+        points=need,
+        polish=False,
+        orientation=term,
+    )
+    score = orient.score(ref[orient.query])
+    if term.sign * score <= term.sign * c.orientation:
+        return False
+    error = curv.score(ref)
+    if error > c.curvature_error:
+        return False
+    c.refined, c.orientation, c.trusted, c.term = ref, score, None, term
+    c.curvature_error = error
     return True
 
 

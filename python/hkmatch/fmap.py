@@ -35,6 +35,7 @@ from . import _core, _threads
 from .shape import Shape, Spectrum, outward_normals
 
 __all__ = [
+    "descriptor_operators",
     "fit",
     "fit_descriptors",
     "fit_sets",
@@ -264,6 +265,28 @@ def fit_sets(
             _solve(As[:, cs] * scale, At[:, ct] * scale, ss.evals, ts.evals, kk, orientation, ops)
         )
     return fits
+
+
+def descriptor_operators(
+    source: Shape,
+    target: Shape,
+    ss: Spectrum,
+    ts: Spectrum,
+    Ds: np.ndarray,
+    Dt: np.ndarray,
+    k: int,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The orientation operators :func:`fit_descriptors` uses, ``(d, k, k)`` per shape.
+
+    Those of the descriptor columns scaled by the source column's M-norm; the leading
+    ``k' x k'`` blocks are the operators at any ``k' ≤ k``.
+    """
+    k = int(min(k, ss.k, ts.k))
+    norm = _m_norms(source.laplacian()[1].diagonal(), Ds)
+    return (
+        orientation_operators(source, ss, Ds / norm, k),
+        orientation_operators(target, ts, Dt / norm, k),
+    )
 
 
 def fit_descriptors(

@@ -29,7 +29,7 @@ from ._threads import limit as _limit_threads
 from .choice import ORIENTATION_BAR, Choice, OrientationTest, choose
 from .heat import _check_ids, _check_times
 from .propagation import Problem, both_spectra, pointwise, residuals
-from .refine import read_rows, refine_map
+from .refine import OrientationTerm, read_rows, refine_map
 from .search import CANDIDATE_DTYPE, search, solution_dtype
 from .shape import InputError, Shape, as_shape
 
@@ -457,7 +457,8 @@ def _match(
         with prog.stage("refinement"):
             trusted = ch.best.trusted if lm_user is None else None
             initial = full_map
-            full_map = _final_refinement(src, tgt, initial, opt, trusted)
+            term = ch.best.term if lm_user is None else None
+            full_map = _final_refinement(src, tgt, initial, opt, trusted, term)
             if lm_user is None and ch.sign and trusted is None:
                 full_map = _kept_oriented(src, tgt, initial, full_map, ch, orient, opt)
             if sample is not None:
@@ -484,9 +485,19 @@ def _match(
 
 
 def _final_refinement(
-    src: Shape, tgt: Shape, initial: np.ndarray, opt: MatchOptions, trusted: Any
+    src: Shape,
+    tgt: Shape,
+    initial: np.ndarray,
+    opt: MatchOptions,
+    trusted: Any,
+    term: OrientationTerm | None = None,
 ) -> np.ndarray:
-    """ZoomOut of step 8 on the options' schedule (:meth:`MatchOptions.refine_schedule`)."""
+    """ZoomOut of step 8 on the options' schedule (:meth:`MatchOptions.refine_schedule`).
+
+    With the winner's orientation term (``term``: its coarse map was refined with it),
+    orientation-aware on the lower half of the spectrum, as that coarse map was
+    (:class:`hkmatch.refine.OrientationTerm`).
+    """
     kr, k0, step = opt.refine_schedule(src, tgt)
     return refine_map(
         src,
@@ -497,6 +508,7 @@ def _final_refinement(
         step=step,
         max_vertices=opt.refine_vertices,
         trusted=trusted,
+        orientation=term,
     )
 
 
@@ -522,7 +534,9 @@ def _kept_oriented(
     got = sign * orient.score(refined[orient.query])
     if got >= ORIENTATION_BAR * sign * best.orientation:
         return refined
-    again = _final_refinement(src, tgt, initial, opt, orient.oriented(best.refined, sign))
+    again = _final_refinement(
+        src, tgt, initial, opt, orient.oriented(best.refined, sign), best.term
+    )
     return again if sign * orient.score(again[orient.query]) > got else refined
 
 

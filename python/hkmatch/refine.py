@@ -53,22 +53,39 @@ Nothing here can turn a correct map into its mirror image: the left/right choice
 is carried by the signs of the antisymmetric eigenfunctions in C, which are
 estimated from the initial map itself.  Refinement keeps whatever symmetry the
 initial map has chosen, right or wrong.
+
+Orientation-aware (``orientation``, an :class:`OrientationTerm`): in the iterations
+on the lower half of the spectrum, each fitted ``C`` is pulled towards the maps that
+commute with the orientation operators of corresponding descriptors (Ren, Poulenard,
+Wonka and Ovsjanikov 2018, the term of :func:`hkmatch.fmap.fit`):
+
+    C ← argmin_C' ‖C' − C‖² + μ Σ_d ‖C' Ot_d − s Os_d C'‖²
+
+(conjugate gradients; μ = :data:`ORIENTATION_WEIGHT` over the operators' mean squared
+Frobenius norm, ``s`` +1 for an orientation-preserving map).  The whole body's
+orientation is settled by the initial map; what this corrects is a part that the
+initial map turned over locally (a lower leg or a head mirrored front to back), which
+plain ZoomOut keeps: SCAPE mesh021 -> mesh045 subdivided 4x (50k vertices), coarse map
+orientation score 0.59 -> 0.85 and final error 0.519 (flipped) -> 0.048; on maps without
+such a part (SCAPE every 10th pair) the final errors moved by less than 0.0003.
 """
 
 from __future__ import annotations
 
 import contextlib
 import hashlib
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from scipy.linalg import solve_triangular
+from scipy.sparse.linalg import LinearOperator, cg
 from scipy.spatial import cKDTree
 
 from . import _core, _threads
 from .shape import InputError, Shape
 
-__all__ = ["refine_map"]
+__all__ = ["OrientationTerm", "refine_map"]
 
 #: Rows per group of the pruned exact search (:class:`_Rows`).
 GROUP_ROWS = 16
@@ -76,6 +93,88 @@ GROUP_ROWS = 16
 #: :func:`_nearest` (measured on SCAPE maps: 2.4-3.3x faster at 5000 rows and
 #: k = 20-100, even at 2000, slower at 1000).
 GROUPED_FROM = 2000
+
+
+#: weight of the orientation term of the refinement (relative to ``‖C' − C‖²``, the
+#: operators normalised by their mean Frobenius norm): that of the coarse fit's
+#: orientation term (:data:`hkmatch.fmap.W_ORIENTATION`).  Ten times more (0.1) made
+#: the term dominate the fit where two poses' descriptors differ: the curvature error
+#: of the right coarse map of SCAPE mesh021 -> mesh045 went 0.388 -> 0.477 and a
+#: front/back turn won.
+ORIENTATION_WEIGHT = 0.01
+
+
+@dataclass(frozen=True)
+class OrientationTerm:
+    """Orientation operators of corresponding descriptors, for :func:`refine_map`.
+
+    ``source``, ``target``: ``(d, K, K)`` reduced operators ``g ↦ ⟨n × ∇f, ∇g⟩`` of
+    the ``d`` descriptors ``f`` on each shape (:func:`hkmatch.fmap.orientation_operators`,
+    descriptor ``j`` of one corresponding to descriptor ``j`` of the other); ``sign``
+    +1 for an orientation-preserving map, -1 for a mirror.  Every iteration at
+    ``kᵢ ≤ K`` (but the last) uses their leading ``kᵢ x kᵢ`` blocks (the reduced
+    operators at ``kᵢ``).
+    """
+
+    source: np.ndarray
+    target: np.ndarray
+    sign: int
+
+    def __post_init__(self) -> None:
+        if self.source.ndim != 3 or self.source.shape != self.target.shape:
+            raise InputError(
+                "`orientation` operators must be two (d, K, K) arrays of one shape, got "
+                f"{self.source.shape} and {self.target.shape}"
+            )
+        if self.sign not in (1, -1):
+            raise InputError(f"`orientation` sign must be +1 or -1, got {self.sign}")
+
+    @property
+    def k(self) -> int:
+        """The largest ``kᵢ`` the term applies to."""
+        return int(self.source.shape[1])
+
+    def apply(self, C: np.ndarray) -> np.ndarray:
+        """``argmin_C' ‖C' − C‖² + μ Σ_d ‖C' Ot_d − s Os_d C'‖²`` (see the module docs).
+
+        Conjugate gradients on the normal equations ``(I + μ H) C' = C``, ``H`` applied
+        as ``Σ_d R_d Otᵀ − s Osᵀ R_d`` with ``R_d = C' Ot_d − s Os_d C'`` (``d k³`` per
+        product, never the ``k² x k²`` matrix; :func:`_oriented_dense` is the oracle).
+        """
+        ki = C.shape[0]
+        Os, Ot = self.source[:, :ki, :ki], self.target[:, :ki, :ki]
+        mu = _orientation_mu(Os)
+        s = float(self.sign)
+        OsT, OtT = Os.transpose(0, 2, 1), Ot.transpose(0, 2, 1)
+
+        def normal(v: np.ndarray) -> np.ndarray:
+            X = v.reshape(ki, ki)
+            R = X @ Ot - s * (Os @ X)
+            return (X + mu * (R @ OtT - s * (OsT @ R)).sum(axis=0)).ravel()
+
+        op = LinearOperator((ki * ki, ki * ki), matvec=normal, dtype=np.float64)
+        x, _ = cg(op, C.ravel(), x0=C.ravel(), rtol=1e-6, maxiter=200)
+        return np.asarray(x).reshape(ki, ki)
+
+
+def _orientation_mu(Os: np.ndarray) -> float:
+    """μ of the orientation term: the weight over the operators' mean squared norm."""
+    scale = float(np.mean([np.linalg.norm(o) for o in Os])) or 1.0
+    return ORIENTATION_WEIGHT / scale**2
+
+
+def _oriented_dense(C: np.ndarray, term: OrientationTerm) -> np.ndarray:
+    """:meth:`OrientationTerm.apply` by a dense ``k² x k²`` solve (the test oracle)."""
+    ki = C.shape[0]
+    Os, Ot = term.source[:, :ki, :ki], term.target[:, :ki, :ki]
+    eye = np.eye(ki)
+    # row-major vec: vec(X A) = (I ⊗ Aᵀ) vec(X), vec(A X) = (A ⊗ I) vec(X)
+    H = np.zeros((ki * ki, ki * ki))
+    for os_, ot in zip(Os, Ot):
+        R = np.kron(eye, ot.T) - term.sign * np.kron(os_, eye)
+        H += R.T @ R
+    x = np.linalg.solve(np.eye(ki * ki) + _orientation_mu(Os) * H, C.ravel())
+    return x.reshape(ki, ki)  # type: ignore[no-any-return]
 
 
 def _int_arg(value: Any, name: str, lo: int) -> int:
@@ -318,6 +417,7 @@ def refine_map(
     bidirectional: bool = True,
     trusted: Any = None,
     polish: bool = True,
+    orientation: OrientationTerm | None = None,
 ) -> np.ndarray:
     """Refine a vertex map between near-isometric shapes with ZoomOut.
 
@@ -363,6 +463,10 @@ def refine_map(
         shape's samples, descend on its whole edge graph to a closer vertex (default;
         see the module docs).  :mod:`hkmatch.choice` turns it off for the pool's coarse
         refinements, whose maps its bars were measured on.
+    orientation : OrientationTerm, optional
+        Orientation-aware refinement: every iteration at ``kᵢ ≤ orientation.k`` (but the
+        last) pulls its functional map towards the maps that commute with the
+        descriptors' orientation operators (see the module docs).  Default: plain.
 
     Returns
     -------
@@ -426,6 +530,11 @@ def refine_map(
         raise InputError(f"`k0` ({k0}) must not exceed `k` ({k})")
     if max_vertices is not None:
         max_vertices = _int_arg(max_vertices, "max_vertices", k)
+    if orientation is not None and not isinstance(orientation, OrientationTerm):
+        raise InputError(
+            "`orientation` must be an hkmatch.refine.OrientationTerm, got "
+            f"{type(orientation).__name__}"
+        )
     trust = None
     if trusted is not None:
         trust = np.asarray(trusted)
@@ -510,6 +619,8 @@ def refine_map(
                 else:
                     C_back = _fit(phi_t[data_it, :ki], phi_s[T_back, :ki], w_back, subsampled)
                 C = 0.5 * (C + C_back.T)
+            if orientation is not None and not last and ki <= orientation.k:
+                C = orientation.apply(C)
             if not last:
                 q_fwd = phi_s[sample, :ki] @ C
                 T = fwd.nearest(q_fwd, ki)
