@@ -327,3 +327,21 @@ def test_solve_is_the_least_squares_minimiser_of_the_three_terms():
         want = np.linalg.lstsq(np.stack(cols, axis=1), b, rcond=None)[0].reshape(k, k)
         got = fmap._solve(As, At, ls, lt, k, sign, (Os, Ot) if sign else None)
         np.testing.assert_allclose(got, want, rtol=0, atol=1e-8 * np.abs(want).max())
+
+
+def test_orientation_operators_on_a_part_of_the_faces(figure_source):
+    """``max_faces``: every face when there are no more (the same operators); fewer, an
+    area-weighted estimate from faces spread over the surface, close to the full integral."""
+    from hkmatch import fmap
+
+    sp = figure_source.spectrum(K_FIGURE)
+    w = fmap.wave_kernel_signature(sp)
+    full = fmap.orientation_operators(figure_source, sp, w, 20)
+    n_faces = len(fmap._face_frame(figure_source)[0])
+    same = fmap.orientation_operators(figure_source, sp, w, 20, max_faces=n_faces)
+    np.testing.assert_array_equal(same, full)
+    part = fmap.orientation_operators(figure_source, sp, w, 20, max_faces=(3 * n_faces) // 4)
+    rel = np.linalg.norm(part - full) / np.linalg.norm(full)
+    assert 0 < rel < 0.1
+    # the area ratio scales the estimate: without it the part's sum is ~3/4 of the whole
+    assert abs(np.linalg.norm(part) / np.linalg.norm(full) - 1) < 0.1

@@ -112,6 +112,11 @@ DISTORTION_POINTS = 64
 #: front/back-turned body keeps the distances as well as the right map but not the
 #: heat kernel's energy, so neither signal alone may overrule the curvature here
 CONTESTED = 2 * NEAR_TIE
+#: faces (at most) on which the orientation term's operators are integrated: every face
+#: up to about 50k vertices; beyond, faces spread over the surface, whose estimate of the
+#: operators is within about 2 % (SCAPE mesh021 subdivided to 50k vertices: 1.8 % on half
+#: of its faces, 4.5 % on 12.5k) at a tenth of the cost on a 500k-vertex mesh
+TERM_FACES = 100_000
 
 
 def orientation_term(pb: Problem, sign: int) -> OrientationTerm | None:
@@ -120,16 +125,17 @@ def orientation_term(pb: Problem, sign: int) -> OrientationTerm | None:
     The orientation operators of both shapes' wave kernel signatures
     (:func:`hkmatch.fmap.wave_kernel_signature`, the landmark-free candidate's
     descriptors: intrinsic, defined everywhere, varying along every limb) on the lower
-    half of the spectrum, ``k // 2`` eigenpairs.
+    half of the spectrum, ``k // 2`` eigenpairs, integrated on at most ``TERM_FACES``
+    faces of each shape.
     """
     if not sign:
         return None
     ws, wt = _wks(pb)
+    half = max(2, min(pb.ss.k, pb.ts.k) // 2)
     Os, Ot = fmap.descriptor_operators(
-        pb.src, pb.tgt, pb.ss, pb.ts, ws, wt, max(pb.ss.k // 2, min(fmap.FIT_K, pb.ss.k))
+        pb.src, pb.tgt, pb.ss, pb.ts, ws, wt, half, max_faces=TERM_FACES
     )
-    half = max(2, pb.ss.k // 2)
-    return OrientationTerm(Os[:, :half, :half], Ot[:, :half, :half], 1 if sign > 0 else -1)
+    return OrientationTerm(Os, Ot, 1 if sign > 0 else -1)
 
 
 def _wks(pb: Problem) -> tuple[np.ndarray, np.ndarray]:

@@ -81,7 +81,11 @@ def _face_frame(shape: Shape) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def orientation_operators(
-    shape: Shape, spectrum: Spectrum, descriptors: np.ndarray, k: int
+    shape: Shape,
+    spectrum: Spectrum,
+    descriptors: np.ndarray,
+    k: int,
+    max_faces: int | None = None,
 ) -> np.ndarray:
     """Reduced operators ``Φᵀ M (g ↦ ⟨n × ∇f, ∇g⟩) Φ`` of each descriptor ``f``.
 
@@ -105,19 +109,34 @@ def orientation_operators(
         Vertex functions ``f``.
     k : int
         Basis size.
+    max_faces : int, optional
+        On a mesh with more faces, the integral is estimated on this many faces
+        spread over the surface (stratified along a Z-order curve of their centroids),
+        scaled by the ratio of the total area to theirs: the integrand is smooth on
+        the scale of the ``k``-th eigenfunction, so a 500k-vertex mesh does not need
+        every one of its million faces (cost ``O(faces · d · k²)``).  Default: every face.
 
     Returns
     -------
     (d, k, k) float64
     """
-    F, _, _ = _face_frame(shape)
-    return _core.orientation_operators(
+    F, _, area = _face_frame(shape)
+    scale = 1.0
+    if max_faces is not None and len(F) > max_faces:
+        from .refine import _subsample
+
+        V = shape.V_normalized
+        pick = _subsample(V[F].mean(axis=1), np.arange(len(F)), int(max_faces))
+        scale = float(area.sum() / area[pick].sum())
+        F = F[pick]
+    ops = _core.orientation_operators(
         np.ascontiguousarray(F, dtype=np.int64),
         np.ascontiguousarray(spectrum.evecs, dtype=np.float64),
         np.ascontiguousarray(descriptors, dtype=np.float64),
         int(k),
         threads=_threads.current(),
     )
+    return ops if scale == 1.0 else ops * scale
 
 
 def landmark_descriptors(
@@ -275,17 +294,19 @@ def descriptor_operators(
     Ds: np.ndarray,
     Dt: np.ndarray,
     k: int,
+    max_faces: int | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The orientation operators :func:`fit_descriptors` uses, ``(d, k, k)`` per shape.
 
     Those of the descriptor columns scaled by the source column's M-norm; the leading
-    ``k' x k'`` blocks are the operators at any ``k' ≤ k``.
+    ``k' x k'`` blocks are the operators at any ``k' ≤ k``.  ``max_faces``: see
+    :func:`orientation_operators`.
     """
     k = int(min(k, ss.k, ts.k))
     norm = _m_norms(source.laplacian()[1].diagonal(), Ds)
     return (
-        orientation_operators(source, ss, Ds / norm, k),
-        orientation_operators(target, ts, Dt / norm, k),
+        orientation_operators(source, ss, Ds / norm, k, max_faces),
+        orientation_operators(target, ts, Dt / norm, k, max_faces),
     )
 
 
