@@ -495,3 +495,25 @@ def test_the_final_refinement_carries_the_winners_orientation_term(
     seen.clear()
     hkmatch.match(figure_source, figure_target, landmarks=m.landmarks)
     assert seen == [None]
+
+
+def test_orientation_term_scales_each_shapes_own_operators(figure_source, figure_target):
+    """The term's operators are those of the M-norm-scaled signatures (what
+    ``fmap.fit_descriptors`` builds), from operators computed once per shape."""
+    from conftest import K_FIGURE
+    from hkmatch import fmap
+    from hkmatch.choice import _shape_operators, _wks, orientation_term
+    from hkmatch.propagation import Problem
+
+    pb = Problem(figure_source, figure_target, K_FIGURE, 16, None)
+    term = orientation_term(pb, 1)
+    ws, wt = _wks(pb)
+    norm = fmap._m_norms(figure_source.laplacian()[1].diagonal(), ws)
+    k = K_FIGURE // 2
+    want_s = fmap.orientation_operators(figure_source, pb.ss, ws / norm, k)
+    want_t = fmap.orientation_operators(figure_target, pb.ts, wt / norm, k)
+    scale = np.abs(want_s).max()
+    np.testing.assert_allclose(term.source, want_s, rtol=0, atol=1e-12 * scale)
+    np.testing.assert_allclose(term.target, want_t, rtol=0, atol=1e-12 * np.abs(want_t).max())
+    # shape-only: the second pair of the same shapes reads them again
+    assert _shape_operators(figure_source, pb.ss, k) is _shape_operators(figure_source, pb.ss, k)

@@ -126,16 +126,31 @@ def orientation_term(pb: Problem, sign: int) -> OrientationTerm | None:
     (:func:`hkmatch.fmap.wave_kernel_signature`, the landmark-free candidate's
     descriptors: intrinsic, defined everywhere, varying along every limb) on the lower
     half of the spectrum, ``k // 2`` eigenpairs, integrated on at most ``TERM_FACES``
-    faces of each shape.
+    faces of each shape; each column pair scaled by the source column's M-norm, as
+    :func:`hkmatch.fmap.fit_descriptors` scales them.  The operators are linear in the
+    descriptor, so each shape's are computed once (shape-only: a batch pays for them
+    once per shape, not per pair) and only scaled per pair.
     """
     if not sign:
         return None
-    ws, wt = _wks(pb)
     half = max(2, min(pb.ss.k, pb.ts.k) // 2)
-    Os, Ot = fmap.descriptor_operators(
-        pb.src, pb.tgt, pb.ss, pb.ts, ws, wt, half, max_faces=TERM_FACES
-    )
+    ws = _shape_wks(pb.src, pb.ss)
+    norm = fmap._m_norms(pb.src.laplacian()[1].diagonal(), ws)[:, None, None]
+    Os = _shape_operators(pb.src, pb.ss, half) / norm
+    Ot = _shape_operators(pb.tgt, pb.ts, half) / norm
     return OrientationTerm(Os, Ot, 1 if sign > 0 else -1)
+
+
+def _shape_operators(shape: Shape, spectrum: Spectrum, k: int) -> np.ndarray:
+    """The orientation operators of ``shape``'s own wave kernel signatures (cached)."""
+    key = f"wks_operators:{spectrum.k}:{k}:{TERM_FACES}"
+    got = shape._derived.get(key)
+    if got is None or got[0] is not spectrum:
+        ops = fmap.orientation_operators(
+            shape, spectrum, _shape_wks(shape, spectrum), k, max_faces=TERM_FACES
+        )
+        got = shape._derived[key] = (spectrum, ops)
+    return got[1]  # type: ignore[no-any-return]
 
 
 def _wks(pb: Problem) -> tuple[np.ndarray, np.ndarray]:

@@ -35,7 +35,6 @@ from . import _core, _threads
 from .shape import Shape, Spectrum, outward_normals
 
 __all__ = [
-    "descriptor_operators",
     "fit",
     "fit_descriptors",
     "fit_sets",
@@ -284,30 +283,6 @@ def fit_sets(
             _solve(As[:, cs] * scale, At[:, ct] * scale, ss.evals, ts.evals, kk, orientation, ops)
         )
     return fits
-
-
-def descriptor_operators(
-    source: Shape,
-    target: Shape,
-    ss: Spectrum,
-    ts: Spectrum,
-    Ds: np.ndarray,
-    Dt: np.ndarray,
-    k: int,
-    max_faces: int | None = None,
-) -> tuple[np.ndarray, np.ndarray]:
-    """The orientation operators :func:`fit_descriptors` uses, ``(d, k, k)`` per shape.
-
-    Those of the descriptor columns scaled by the source column's M-norm; the leading
-    ``k' x k'`` blocks are the operators at any ``k' ≤ k``.  ``max_faces``: see
-    :func:`orientation_operators`.
-    """
-    k = int(min(k, ss.k, ts.k))
-    norm = _m_norms(source.laplacian()[1].diagonal(), Ds)
-    return (
-        orientation_operators(source, ss, Ds / norm, k, max_faces),
-        orientation_operators(target, ts, Dt / norm, k, max_faces),
-    )
 
 
 def fit_descriptors(
