@@ -213,18 +213,16 @@ def test_cell_scores_find_the_region_a_map_turns_over(mirror_shape):
     assert -0.5 < test.score(half[test.query]) < 0.5
 
 
-def test_repair_maps_a_turned_over_region_from_the_rest(figure_pair, figure_source, figure_target):
-    """A true map with one half folded over (mirrored) onto the other; refined plainly,
-    a turned-over region stays (measured: orientation 0.76, error 0.024); refined
-    from the cells that keep the orientation, it is gone (1.00, 0.002)."""
+def _folded_pool(src, tgt, truth):
+    """A true map with one half folded over, as the pool sees it: ``(initial, problem,
+    orientation test, curvature test, the vertices read, error of a map, its coarse
+    refinement)``."""
     from conftest import K_FIGURE
     from hkmatch import geodesic_error
-    from hkmatch.choice import POOL_REFINE_VERTICES, Candidate, _repair
+    from hkmatch.choice import _coarse
     from hkmatch.evaluate import farthest_point_sampling
     from hkmatch.propagation import Problem
-    from hkmatch.refine import refine_map
 
-    src, tgt, truth = figure_source, figure_target, figure_pair.truth
     initial, _ = folded_map(src.V, truth, 1)
     pb = Problem(src, tgt, K_FIGURE, 16, None)
     orient = OrientationTest(src, tgt)
@@ -236,8 +234,17 @@ def test_repair_maps_a_turned_over_region_from_the_rest(figure_pair, figure_sour
         return float(geodesic_error(tgt, m[pts], truth[pts]).mean())
 
     # as the pool refines (on its samples only)
-    kw = dict(k=K_FIGURE, max_vertices=POOL_REFINE_VERTICES, points=need, polish=False)
-    plain = refine_map(src, tgt, initial, **kw)
+    return initial, pb, orient, curv, need, err, _coarse(pb, initial, need)
+
+
+def test_repair_maps_a_turned_over_region_from_the_rest(figure_pair, figure_source, figure_target):
+    """A true map with one half folded over (mirrored) onto the other; refined plainly,
+    a turned-over region stays (measured: orientation 0.76, error 0.024); refined
+    from the cells that keep the orientation, it is gone (1.00, 0.002)."""
+    from hkmatch.choice import Candidate, _repair
+
+    src, tgt, truth = figure_source, figure_target, figure_pair.truth
+    initial, pb, orient, curv, need, err, plain = _folded_pool(src, tgt, truth)
     c = Candidate(0, np.eye(2), plain)
     c.orientation = c.first_orientation = orient.score(plain[orient.query])
     c.curvature_error = curv.score(plain)
@@ -419,23 +426,11 @@ def test_a_contested_call_needs_the_energy_and_the_distortion(
 def test_reorient_turns_a_folded_half_back(figure_pair, figure_source, figure_target):
     """The pool's last repair (:func:`hkmatch.choice._reorient`): orientation-aware
     refinement from the whole initial map, kept only when it scores better."""
-    from conftest import K_FIGURE
-    from hkmatch import geodesic_error
-    from hkmatch.choice import POOL_REFINE_VERTICES, Candidate, _reorient, orientation_term
-    from hkmatch.evaluate import farthest_point_sampling
-    from hkmatch.propagation import Problem
-    from hkmatch.refine import refine_map
+    from hkmatch.choice import Candidate, _reorient, orientation_term
 
     src, tgt, truth = figure_source, figure_target, figure_pair.truth
-    initial, _ = folded_map(src.V, truth, 1)
-    pb = Problem(src, tgt, K_FIGURE, 16, None)
-    orient = OrientationTest(src, tgt)
-    curv = CurvatureTest(src, tgt, pb.ss)
-    need = np.union1d(orient.query, curv.points)
+    initial, pb, orient, curv, need, err, plain = _folded_pool(src, tgt, truth)
     term = orientation_term(pb, 1)
-    pts = farthest_point_sampling(src, 256)
-    kw = dict(k=K_FIGURE, max_vertices=POOL_REFINE_VERTICES, points=need, polish=False)
-    plain = refine_map(src, tgt, initial, **kw)
     c = Candidate(0, np.eye(2), plain)
     c.orientation = orient.score(plain[orient.query])
     c.trusted = np.ones(src.n_vertices, dtype=bool)
@@ -448,7 +443,7 @@ def test_reorient_turns_a_folded_half_back(figure_pair, figure_source, figure_ta
     c.curvature_error = curv.score(plain)
     assert _reorient(pb, c, initial, orient, curv, need, term) is True
     assert c.orientation > 0.99 and c.trusted is None and c.term is term
-    assert float(geodesic_error(tgt, c.refined[pts], truth[pts]).mean()) < 0.005
+    assert err(c.refined) < 0.005
     assert c.curvature_error == pytest.approx(curv.score(c.refined))
     # a better-oriented map is left alone
     ok = Candidate(1, np.eye(2), truth.copy())

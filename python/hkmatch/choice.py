@@ -452,15 +452,7 @@ def evaluate_pool(
     out, initials = [], []
     for r, C in fits:
         initials.append(pointwise(pb, C, rows))
-        ref = refine_map(
-            pb.src,
-            pb.tgt,
-            initials[-1],
-            k=pb.ss.k,
-            max_vertices=POOL_REFINE_VERTICES,
-            points=need,
-            polish=False,
-        )
+        ref = _coarse(pb, initials[-1], need)
         c = Candidate(r, C, ref)
         c.orientation = c.first_orientation = orient.score(ref[orient.query])
         c.curvature_error = curv.score(ref)
@@ -479,6 +471,23 @@ def evaluate_pool(
                 if term is not None:
                     _reorient(pb, c, initial, orient, curv, need, term)
     return out
+
+
+def _coarse(pb: Problem, initial: np.ndarray, need: np.ndarray, **kwargs: object) -> np.ndarray:
+    """The pool's coarse refinement of ``initial``, with ``refine_map``'s other ``kwargs``.
+
+    On ``POOL_REFINE_VERTICES`` samples, images of ``need`` only, unpolished.
+    """
+    return refine_map(
+        pb.src,
+        pb.tgt,
+        initial,
+        k=pb.ss.k,
+        max_vertices=POOL_REFINE_VERTICES,
+        points=need,
+        polish=False,
+        **kwargs,  # type: ignore[arg-type]
+    )
 
 
 def _repair(
@@ -506,16 +515,7 @@ def _repair(
     trusted = orient.oriented(c.refined, sign)
     if trusted.all():
         return False
-    ref = refine_map(
-        pb.src,
-        pb.tgt,
-        initial,
-        k=pb.ss.k,
-        max_vertices=POOL_REFINE_VERTICES,
-        points=need,
-        trusted=trusted,
-        polish=False,
-    )
+    ref = _coarse(pb, initial, need, trusted=trusted)
     score = orient.score(ref[orient.query])
     if sign * score <= sign * c.orientation:
         return False
@@ -547,16 +547,7 @@ def _reorient(
     0.042 -> 0.165); a part that was turned over carries the curvature better once
     turned back (mesh021 -> mesh045 at 50k: 0.391 -> 0.380).
     """
-    ref = refine_map(
-        pb.src,
-        pb.tgt,
-        initial,
-        k=pb.ss.k,
-        max_vertices=POOL_REFINE_VERTICES,
-        points=need,
-        polish=False,
-        orientation=term,
-    )
+    ref = _coarse(pb, initial, need, orientation=term)
     score = orient.score(ref[orient.query])
     if term.sign * score <= term.sign * c.orientation:
         return False
