@@ -292,12 +292,26 @@ def _random_term(sign: int, d: int = 3, k: int = 6, seed: int = 0) -> refine.Ori
     )
 
 
+def _oriented_dense(C: np.ndarray, term: refine.OrientationTerm) -> np.ndarray:
+    """``OrientationTerm.apply`` by a dense ``k² x k²`` solve (the oracle)."""
+    ki = C.shape[0]
+    Os, Ot = term.source[:, :ki, :ki], term.target[:, :ki, :ki]
+    eye = np.eye(ki)
+    # row-major vec: vec(X A) = (I ⊗ Aᵀ) vec(X), vec(A X) = (A ⊗ I) vec(X)
+    H = np.zeros((ki * ki, ki * ki))
+    for os_, ot in zip(Os, Ot):
+        R = np.kron(eye, ot.T) - term.sign * np.kron(os_, eye)
+        H += R.T @ R
+    x = np.linalg.solve(np.eye(ki * ki) + refine._orientation_mu(Os) * H, C.ravel())
+    return x.reshape(ki, ki)
+
+
 @pytest.mark.parametrize("sign", [1, -1])
 def test_orientation_term_matches_its_dense_oracle(sign):
     term = _random_term(sign)
     C = np.random.default_rng(1).standard_normal((5, 5))  # a leading 5 x 5 block of K = 6
     fast = term.apply(C)
-    np.testing.assert_allclose(fast, refine._oriented_dense(C, term), rtol=0, atol=1e-5)
+    np.testing.assert_allclose(fast, _oriented_dense(C, term), rtol=0, atol=1e-5)
     # and it is the minimiser: lower objective than the fit it started from
     Os, Ot = term.source[:, :5, :5], term.target[:, :5, :5]
     mu = refine._orientation_mu(Os)

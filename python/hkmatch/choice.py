@@ -48,6 +48,7 @@ orientation and curvature tests.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
@@ -141,16 +142,27 @@ def orientation_term(pb: Problem, sign: int) -> OrientationTerm | None:
     return OrientationTerm(Os, Ot, 1 if sign > 0 else -1)
 
 
-def _shape_operators(shape: Shape, spectrum: Spectrum, k: int) -> np.ndarray:
-    """The orientation operators of ``shape``'s own wave kernel signatures (cached)."""
-    key = f"wks_operators:{spectrum.k}:{k}:{TERM_FACES}"
+def _per_spectrum(shape: Shape, spectrum: Spectrum, key: str, build: Any) -> np.ndarray:
+    """``build()``, once per shape, ``key`` and spectrum (shape-only).
+
+    Built again when the shape's spectrum is another object than the one it was built on.
+    """
     got = shape._derived.get(key)
     if got is None or got[0] is not spectrum:
-        ops = fmap.orientation_operators(
-            shape, spectrum, _shape_wks(shape, spectrum), k, max_faces=TERM_FACES
-        )
-        got = shape._derived[key] = (spectrum, ops)
+        got = shape._derived[key] = (spectrum, build())
     return got[1]  # type: ignore[no-any-return]
+
+
+def _shape_operators(shape: Shape, spectrum: Spectrum, k: int) -> np.ndarray:
+    """The orientation operators of ``shape``'s own wave kernel signatures (cached)."""
+    return _per_spectrum(
+        shape,
+        spectrum,
+        f"wks_operators:{spectrum.k}:{k}:{TERM_FACES}",
+        lambda: fmap.orientation_operators(
+            shape, spectrum, _shape_wks(shape, spectrum), k, max_faces=TERM_FACES
+        ),
+    )
 
 
 def _wks(pb: Problem) -> tuple[np.ndarray, np.ndarray]:
@@ -159,11 +171,9 @@ def _wks(pb: Problem) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _shape_wks(shape: Shape, spectrum: Spectrum) -> np.ndarray:
-    key = f"wks:{spectrum.k}"
-    got = shape._derived.get(key)
-    if got is None or got[0] is not spectrum:
-        got = shape._derived[key] = (spectrum, fmap.wave_kernel_signature(spectrum))
-    return got[1]  # type: ignore[no-any-return]
+    return _per_spectrum(
+        shape, spectrum, f"wks:{spectrum.k}", lambda: fmap.wave_kernel_signature(spectrum)
+    )
 
 
 def _fps(points: np.ndarray, n: int, start: int = 0) -> np.ndarray:
@@ -467,9 +477,10 @@ def evaluate_pool(
                 for _ in range(REPAIR_ROUNDS):
                     if not _repair(pb, c, initial, orient, curv, need, orientation):
                         break
-                term = term or orientation_term(pb, orientation)
-                if term is not None:
-                    _reorient(pb, c, initial, orient, curv, need, term)
+                if term is None:
+                    term = orientation_term(pb, orientation)
+                assert term is not None  # orientation is non-zero here
+                _reorient(pb, c, initial, orient, curv, need, term)
     return out
 
 

@@ -139,7 +139,7 @@ class OrientationTerm:
 
         Conjugate gradients on the normal equations ``(I + μ H) C' = C``, ``H`` applied
         as ``Σ_d R_d Otᵀ − s Osᵀ R_d`` with ``R_d = C' Ot_d − s Os_d C'`` (``d k³`` per
-        product, never the ``k² x k²`` matrix; :func:`_oriented_dense` is the oracle).
+        product, never the ``k² x k²`` matrix; a dense solve is the tests' oracle).
         """
         ki = C.shape[0]
         Os, Ot = self.source[:, :ki, :ki], self.target[:, :ki, :ki]
@@ -161,20 +161,6 @@ def _orientation_mu(Os: np.ndarray) -> float:
     """μ of the orientation term: the weight over the operators' mean squared norm."""
     scale = float(np.mean([np.linalg.norm(o) for o in Os])) or 1.0
     return ORIENTATION_WEIGHT / scale**2
-
-
-def _oriented_dense(C: np.ndarray, term: OrientationTerm) -> np.ndarray:
-    """:meth:`OrientationTerm.apply` by a dense ``k² x k²`` solve (the test oracle)."""
-    ki = C.shape[0]
-    Os, Ot = term.source[:, :ki, :ki], term.target[:, :ki, :ki]
-    eye = np.eye(ki)
-    # row-major vec: vec(X A) = (I ⊗ Aᵀ) vec(X), vec(A X) = (A ⊗ I) vec(X)
-    H = np.zeros((ki * ki, ki * ki))
-    for os_, ot in zip(Os, Ot):
-        R = np.kron(eye, ot.T) - term.sign * np.kron(os_, eye)
-        H += R.T @ R
-    x = np.linalg.solve(np.eye(ki * ki) + _orientation_mu(Os) * H, C.ravel())
-    return x.reshape(ki, ki)  # type: ignore[no-any-return]
 
 
 def _int_arg(value: Any, name: str, lo: int) -> int:
