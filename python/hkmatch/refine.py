@@ -209,9 +209,10 @@ class _Rows:
     """
 
     def __init__(self, shape: Shape, phi: np.ndarray, ids: np.ndarray, k: int) -> None:
-        self.phi, self.ids = phi, ids
+        self.ids = ids
         self.ordered: np.ndarray | None = None
         if ids.size < GROUPED_FROM:
+            self.rows = phi[ids, :k]  # gathered once; every search reads a prefix
             return
 
         def build() -> tuple[np.ndarray, np.ndarray]:
@@ -222,16 +223,17 @@ class _Rows:
             return ids[order], starts
 
         self.ordered, self.starts = _per_rows(shape, "l2_groups", k, ids, build)
+        self.rows = phi[self.ordered, :k]
 
     def nearest(self, query: np.ndarray, ki: int) -> np.ndarray:
         """The id (in ``ids``) of the row nearest to every row of ``query`` in ``ki`` columns."""
         if self.ordered is None:
-            return self.ids[_nearest(query, self.phi[self.ids, :ki])]
+            return self.ids[_nearest(query, self.rows[:, :ki])]
         if query.shape[0] == 0:
             return np.zeros(0, dtype=np.int64)
         idx, _ = _core.l2_nearest_grouped(
             np.ascontiguousarray(query, dtype=np.float64),
-            np.ascontiguousarray(self.phi[self.ordered, :ki]),
+            np.ascontiguousarray(self.rows[:, :ki]),
             self.starts,
             threads=_threads.current(),
         )
@@ -558,6 +560,8 @@ def refine_map(
         data_it = _subsample(target.V, data, max_vertices)
     w = mass[sample]
     T = T0[sample]
+    # the rows the iterations push through C, gathered once (each reads a prefix)
+    rows_s, rows_t = phi_s[sample], phi_t[data_it]
     # the searches of every iteration: among the target's rows, and back among the source's
     fwd = _Rows(target, phi_t, data_it, k)
     bwd = _Rows(source, phi_s, sample, k) if bidirectional else None
@@ -608,12 +612,12 @@ def refine_map(
             if orientation is not None and not last and ki <= orientation.k:
                 C = orientation.apply(C)
             if not last:
-                q_fwd = phi_s[sample, :ki] @ C
+                q_fwd = rows_s[:, :ki] @ C
                 T = fwd.nearest(q_fwd, ki)
                 if nbr_t is not None:  # from the samples' nearest onto the whole surface
                     T = _descend(q_fwd, phi_t, nbr_t, T)
                 if bwd is not None:
-                    q_bwd = phi_t[data_it, :ki] @ C.T
+                    q_bwd = rows_t[:, :ki] @ C.T
                     T_back = bwd.nearest(q_bwd, ki)
                     if nbr_s is not None:
                         T_back = _descend(q_bwd, phi_s, nbr_s, T_back)
