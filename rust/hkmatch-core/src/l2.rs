@@ -206,8 +206,10 @@ const MAX_STEPS: usize = 10_000;
 ///
 /// Every query `i` starts at row `start[i]` and moves to the closest of the rows
 /// `nbr[cur]` (a row of `width` ids, conventionally `cur` itself first and padded
-/// with it) while that is strictly closer than where it is; ties go to the
-/// earlier id in the row. Returns the row where each descent stopped: a local
+/// with it; entries equal to `cur` are not read) while that is strictly closer than
+/// where it is; ties go to the earlier id in the row. Each step computes the
+/// distances of `cur`'s other neighbours only (the one where it is comes from the
+/// step before). Returns the row where each descent stopped: a local
 /// minimum of the distance on the graph. Queries run in parallel; the result
 /// does not depend on the number of threads.
 pub fn l2_descend(
@@ -267,12 +269,17 @@ pub fn l2_descend_strided(
         out.par_iter_mut().enumerate().for_each(|(i, cur)| {
             let q = &query[i * d..(i + 1) * d];
             let mut at = *cur as usize;
+            // the distance where the descent is (carried over from the step that
+            // moved it there: the same function, so the same value)
+            let mut here = sq_dist(q, &data[at * stride..at * stride + d]);
             for _ in 0..MAX_STEPS {
                 let row = &nbr[at * width..(at + 1) * width];
-                let mut best = row[0] as usize;
-                let mut bd = sq_dist(q, &data[best * stride..best * stride + d]);
-                for &j in &row[1..] {
+                let (mut best, mut bd) = (at, here);
+                for &j in row {
                     let j = j as usize;
+                    if j == at {
+                        continue; // the row's own entry and its padding
+                    }
                     let dd = sq_dist(q, &data[j * stride..j * stride + d]);
                     if dd < bd {
                         bd = dd;
@@ -282,7 +289,7 @@ pub fn l2_descend_strided(
                 if best == at {
                     break;
                 }
-                at = best;
+                (at, here) = (best, bd);
             }
             *cur = at as i64;
         });
@@ -459,6 +466,47 @@ pub(crate) mod tests {
         // a neighbour exactly as close as the current row does not move it
         let got = l2_descend(&[0.0], &[1.0, -1.0], 1, &path(2), 3, &[0], None).unwrap();
         assert_eq!(got, vec![0]);
+    }
+
+    #[test]
+    fn descent_ignores_where_and_how_often_a_row_lists_itself() {
+        // the rows of path(m) with the vertex itself moved to the end and repeated as
+        // padding (width 5): the same descents, and the distances the steps carry over
+        // are the ones a full re-evaluation finds
+        let m = 40;
+        let data: Vec<f64> = (0..m)
+            .flat_map(|i| {
+                let t = i as f64 * 0.3;
+                [t.cos() * 10.0, t.sin() * 10.0, (i % 7) as f64]
+            })
+            .collect();
+        let mut wide = Vec::with_capacity(5 * m);
+        for i in 0..m {
+            let prev = if i > 0 { i - 1 } else { i };
+            let next = if i + 1 < m { i + 1 } else { i };
+            wide.extend([prev as i64, i as i64, next as i64, i as i64, i as i64]);
+        }
+        let query: Vec<f64> = (0..25)
+            .flat_map(|r| {
+                let t = r as f64 * 0.47;
+                [t.cos() * 9.0, t.sin() * 11.0, (r % 5) as f64]
+            })
+            .collect();
+        let start: Vec<i64> = (0..25).map(|r| (r * 13 % m) as i64).collect();
+        let got = l2_descend(&query, &data, 3, &wide, 5, &start, Some(2)).unwrap();
+        assert_eq!(
+            got,
+            l2_descend(&query, &data, 3, &path(m), 3, &start, Some(1)).unwrap()
+        );
+        // every end is a local minimum on the path, reached by strictly closer steps
+        for (r, &end) in got.iter().enumerate() {
+            let q = &query[3 * r..3 * r + 3];
+            let at = |j: usize| sq_dist(q, &data[3 * j..3 * j + 3]);
+            let e = end as usize;
+            assert!(e == 0 || at(e - 1) >= at(e));
+            assert!(e + 1 == m || at(e + 1) >= at(e));
+            assert!(at(e) <= at(start[r] as usize));
+        }
     }
 
     #[test]
