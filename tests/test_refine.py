@@ -250,7 +250,7 @@ def test_subsampled_iterations_polish_their_images_on_the_whole_surface(
 
     def spy(query, data, nbr, start):
         got = real(query, data, nbr, start)
-        calls.append((query, data, start, got))
+        calls.append((query, data, nbr, start, got))
         return got
 
     monkeypatch.setattr(refine, "_descend", spy)
@@ -261,10 +261,15 @@ def test_subsampled_iterations_polish_their_images_on_the_whole_surface(
     sample_t = refine._subsample(figure_target.V, np.arange(figure_target.n_vertices), mv)
     sample_s = refine._subsample(figure_source.V, np.arange(figure_source.n_vertices), mv)
     moved = 0
-    for i, (query, data, start, got) in enumerate(calls[:-1]):
+    # the two directions of an iteration run side by side: tell them by their graph
+    forward = [c[2] is refine._neighbours(figure_target) for c in calls[:-1]]
+    assert sum(forward) == n_it and calls[-1][2] is refine._neighbours(figure_target)
+    seen = {True: 0, False: 0}
+    for fwd, (query, data, _, start, got) in zip(forward, calls[:-1]):
         ki = query.shape[1]
-        assert ki == k0 + step * (i // 2) and data.shape[1] == k  # a prefix, read in place
-        assert np.isin(start, sample_t if i % 2 == 0 else sample_s).all()
+        assert ki == k0 + step * seen[fwd] and data.shape[1] == k  # a prefix, read in place
+        seen[fwd] += 1
+        assert np.isin(start, sample_t if fwd else sample_s).all()
         d_start = np.linalg.norm(data[start, :ki] - query, axis=1)
         d_got = np.linalg.norm(data[got, :ki] - query, axis=1)
         assert np.all(d_got <= d_start)

@@ -173,3 +173,63 @@ def test_both_spectra_report_a_failed_solve():
     small = hkmatch.Shape(*pair.source)
     with _threads.limit(2), pytest.raises(hkmatch.InputError, match=r"`k`=400 is too large"):
         propagation.both_spectra(big, small, 400)
+
+
+def test_both_runs_the_two_tasks_at_once_on_half_the_budget_each():
+    import threading
+
+    def task(tag):
+        return tag, _threads.current(), threading.get_ident()
+
+    here = threading.get_ident()
+    with _threads.limit(3):
+        (a, na, ta), (b, nb, tb) = _threads.both(lambda: task("f"), lambda: task("g"))
+        assert (a, b, na, nb) == ("f", "g", 2, 1)
+        assert ta == here and tb != here  # g on the helper thread
+        assert _threads.current() == 3  # the caller's budget is back
+    with _threads.limit(1):  # one thread: one after the other, in the caller
+        (_, na, ta), (_, nb, tb) = _threads.both(lambda: task("f"), lambda: task("g"))
+        assert (na, nb, ta, tb) == (1, 1, here, here)
+    # BLAS keeps the caller's (process-wide) limit in both
+    with _threads.limit(2), _threads.serial_blas():
+        assert _threads.both(_blas_threads, _blas_threads) == ({1}, {1})
+
+
+def test_both_reports_errors_and_waits_for_the_other_task():
+    import time
+
+    done = []
+
+    def slow():
+        time.sleep(0.2)
+        done.append("g")
+        return 1
+
+    def boom():
+        raise ValueError("f failed")
+
+    with _threads.limit(2):
+        with pytest.raises(ValueError, match="f failed"):
+            _threads.both(boom, slow)
+        assert done == ["g"]  # g had ended before f's error came up
+        with pytest.raises(KeyError, match="g failed"):
+            _threads.both(lambda: 0, lambda: {}["g failed"])
+        assert _threads.current() == 2
+
+
+def test_refine_iterations_side_by_side_are_the_sequential_ones_bit_for_bit():
+    # subsampled and polished (the final refinement's path): both directions of every
+    # iteration at once with threads=2, one after the other with threads=1
+    pair = articulated_pair(3000, seed=5)
+    s, t = hkmatch.Shape(*pair.source), hkmatch.Shape(*pair.target)
+    noisy = pair.truth.copy()
+    rng = np.random.default_rng(0)
+    swap = rng.choice(len(noisy), len(noisy) // 4, replace=False)
+    noisy[swap] = rng.integers(0, t.n_vertices, len(swap))
+    out = []
+    for threads in (1, 2, None):
+        with _threads.limit(threads):
+            out.append(hkmatch.refine.refine_map(s, t, noisy, k=30, max_vertices=800))
+    assert out[0].tobytes() == out[1].tobytes() == out[2].tobytes()
+    ok = pair.truth >= 0
+    assert np.mean(out[0][ok] == pair.truth[ok]) > np.mean(noisy[ok] == pair.truth[ok]) + 0.1

@@ -18,18 +18,22 @@ import contextlib
 import contextvars
 import functools
 import os
+import threading
 from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any, Callable, TypeVar
 
 import numpy as np
 
-__all__ = ["bounded", "cores", "current", "default_budget", "limit", "serial_blas"]
+__all__ = ["both", "bounded", "cores", "current", "default_budget", "limit", "serial_blas"]
 
 _CURRENT: contextvars.ContextVar[int | None] = contextvars.ContextVar(
     "hkmatch_threads", default=None
 )
 
 F = TypeVar("F", bound=Callable[..., Any])
+A = TypeVar("A")
+B = TypeVar("B")
 
 
 def current() -> int | None:
@@ -118,3 +122,44 @@ def bounded(func: F) -> F:
             return func(*args, **kwargs)
 
     return wrapper  # type: ignore[return-value]
+
+
+_LOCAL = threading.local()
+
+
+def _helper() -> ThreadPoolExecutor:
+    """The calling thread's one helper thread for :func:`both` (a new one after a fork)."""
+    ex = getattr(_LOCAL, "helper", None)
+    if ex is None or _LOCAL.pid != os.getpid():
+        ex = ThreadPoolExecutor(1, thread_name_prefix="hkmatch-both")
+        _LOCAL.helper, _LOCAL.pid = ex, os.getpid()
+    return ex  # type: ignore[no-any-return]
+
+
+def both(f: Callable[[], A], g: Callable[[], B]) -> tuple[A, B]:
+    """``(f(), g())``, run at the same time on half of the budget each.
+
+    For two independent chains of small numpy products and Rust calls (the
+    forward and backward maps of a ZoomOut iteration): each runs on one core with
+    its own share of the thread budget (:func:`current`, or :func:`default_budget`
+    without one) passed to the Rust calls, instead of both taking turns on all
+    cores; numpy and the Rust core release the GIL while they compute.  With a
+    budget of one thread, ``f`` then ``g``.  The results are those of the
+    sequential calls (the Rust core's do not depend on the thread count, and BLAS
+    keeps whatever limit the caller set, which is process-wide).
+    """
+    n = _CURRENT.get() or default_budget()
+    if n < 2:
+        return f(), g()
+    ctx = contextvars.copy_context()
+    ctx.run(_CURRENT.set, n // 2)
+    fut = _helper().submit(ctx.run, g)
+    token = _CURRENT.set(n - n // 2)
+    try:
+        a = f()
+    except BaseException:
+        fut.exception()  # g has ended before f's error goes up
+        raise
+    finally:
+        _CURRENT.reset(token)
+    return a, fut.result()

@@ -73,6 +73,7 @@ such a part (SCAPE every 10th pair) the final errors moved by less than 0.0003.
 from __future__ import annotations
 
 import contextlib
+import functools
 import hashlib
 from dataclasses import dataclass
 from typing import Any
@@ -477,7 +478,9 @@ def refine_map(
     search, ``O(n_s n_t kᵢ)``; from there on the points are cut once into compact
     groups (:class:`_Rows`) and a query reads only the groups that can hold its
     nearest point, a few per cent of them.  Bidirectional refinement doubles the
-    cost of every iteration but the last.
+    work of every iteration but the last; its two directions (fit, then map) run side
+    by side on half the thread budget each (:func:`hkmatch._threads.both`), so on two
+    or more cores it costs about what one direction does with all of them.
     """
     if not isinstance(source, Shape):
         raise InputError(f"`source` must be an hkmatch.Shape, got {type(source).__name__}")
@@ -577,8 +580,39 @@ def refine_map(
     polished = subsampled and polish
     nbr_s = _neighbours(source) if polished else None
     nbr_t = _neighbours(target) if polished else None
+
+    def fit_fwd(T: np.ndarray, ok: np.ndarray, partial: bool, ki: int) -> np.ndarray:
+        """The functional map of the samples' images ``T`` (the pairs ``ok``)."""
+        if lsq_s is not None and ok.all():
+            return lsq_s.fit(phi_t[T, :ki])
+        return _fit(phi_s[sample[ok], :ki], phi_t[T[ok], :ki], w[ok], partial)
+
+    def fit_bwd(T_back: np.ndarray, ki: int) -> np.ndarray:
+        """The functional map back, of the target samples' images ``T_back``."""
+        if lsq_t is not None:
+            return lsq_t.fit(phi_s[T_back, :ki])
+        return _fit(phi_t[data_it, :ki], phi_s[T_back, :ki], w_back, subsampled)
+
+    def go_fwd(C: np.ndarray, ki: int) -> np.ndarray:
+        """The source samples' images under ``C``."""
+        q = rows_s[:, :ki] @ C
+        T = fwd.nearest(q, ki)
+        if nbr_t is not None:  # from the samples' nearest onto the whole surface
+            T = _descend(q, phi_t, nbr_t, T)
+        return T
+
+    def go_bwd(C: np.ndarray, ki: int) -> np.ndarray:
+        """The target samples' images under ``Cᵀ``, the map back."""
+        assert bwd is not None
+        q = rows_t[:, :ki] @ C.T
+        T_back = bwd.nearest(q, ki)
+        if nbr_s is not None:
+            T_back = _descend(q, phi_s, nbr_s, T_back)
+        return T_back
+
     # the iterations alternate small products with the core's searches: one BLAS
-    # thread for them (the last step's large product gets the budget back)
+    # thread for them (the last step's large product gets the budget back); the two
+    # directions of an iteration run at once, on half the threads each
     serial = contextlib.ExitStack()
     serial.enter_context(_threads.serial_blas())
     try:
@@ -595,32 +629,27 @@ def refine_map(
                 part = ok & trust[sample]
                 if np.count_nonzero(part) >= 2 * ki:
                     ok, partial = part, True
-            if lsq_s is not None and ok.all():
-                C = lsq_s.fit(phi_t[T, :ki])
+            if T_back is None:
+                C = fit_fwd(T, ok, partial, ki)
             else:
-                C = _fit(phi_s[sample[ok], :ki], phi_t[T[ok], :ki], w[ok], partial)
+                # Φt C' ≈ Φs[T'] and C' ≈ Cᵀ: the mean of both fits
+                C, C_back = _threads.both(
+                    functools.partial(fit_fwd, T, ok, partial, ki),
+                    functools.partial(fit_bwd, T_back, ki),
+                )
+                C = 0.5 * (C + C_back.T)
             if it == 0 and orthogonal_init:
                 U, _, Vt = np.linalg.svd(C)
                 C = U @ Vt
-            if T_back is not None:
-                # Φt C' ≈ Φs[T'] and C' ≈ Cᵀ: the mean of both fits
-                if lsq_t is not None:
-                    C_back = lsq_t.fit(phi_s[T_back, :ki])
-                else:
-                    C_back = _fit(phi_t[data_it, :ki], phi_s[T_back, :ki], w_back, subsampled)
-                C = 0.5 * (C + C_back.T)
             if orientation is not None and not last and ki <= orientation.k:
                 C = orientation.apply(C)
             if not last:
-                q_fwd = rows_s[:, :ki] @ C
-                T = fwd.nearest(q_fwd, ki)
-                if nbr_t is not None:  # from the samples' nearest onto the whole surface
-                    T = _descend(q_fwd, phi_t, nbr_t, T)
-                if bwd is not None:
-                    q_bwd = rows_t[:, :ki] @ C.T
-                    T_back = bwd.nearest(q_bwd, ki)
-                    if nbr_s is not None:
-                        T_back = _descend(q_bwd, phi_s, nbr_s, T_back)
+                if bwd is None:
+                    T = go_fwd(C, ki)
+                else:
+                    T, T_back = _threads.both(
+                        functools.partial(go_fwd, C, ki), functools.partial(go_bwd, C, ki)
+                    )
             elif not subsampled:
                 out[final] = fwd.nearest(phi_s[final, :ki] @ C, ki)  # data_it is data
             else:
