@@ -1,8 +1,5 @@
 //! Shortest paths along mesh edges between vertex pairs (early-stopping Dijkstra).
 
-use std::cmp::Ordering;
-use std::collections::BinaryHeap;
-
 use rayon::prelude::*;
 
 use crate::error::{check_finite, check_ids, invalid, Result};
@@ -76,20 +73,159 @@ impl EdgeGraph {
     pub fn n_vertices(&self) -> usize {
         self.offsets.len() - 1
     }
-}
 
-#[derive(Clone, Copy, PartialEq)]
-struct Item(f64, u32);
-impl Eq for Item {}
-impl Ord for Item {
-    fn cmp(&self, o: &Self) -> Ordering {
-        // Min-heap on distance, then vertex id.
-        o.0.total_cmp(&self.0).then(o.1.cmp(&self.1))
+    /// Hint the cache to fetch `dist` of the neighbours of `w`.
+    #[inline]
+    fn prefetch_dist_of_neighbours(&self, w: usize, dist: &[f64]) {
+        #[cfg(target_arch = "x86_64")]
+        {
+            use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+            for &t in &self.targets[self.offsets[w]..self.offsets[w + 1]] {
+                // SAFETY: prefetching is a hint that never faults.
+                #[allow(unused_unsafe)]
+                unsafe {
+                    _mm_prefetch(
+                        dist.as_ptr().wrapping_add(t as usize) as *const i8,
+                        _MM_HINT_T0,
+                    );
+                }
+            }
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        let _ = (w, dist);
+    }
+
+    /// Hint the cache to fetch the adjacency row of `v` (targets and lengths).
+    #[inline]
+    fn prefetch_row(&self, v: usize) {
+        #[cfg(target_arch = "x86_64")]
+        {
+            use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+            let (a, b) = (self.offsets[v], self.offsets[v + 1]);
+            if a < b {
+                let t = self.targets.as_ptr().wrapping_add(a) as *const i8;
+                let l = self.lengths.as_ptr().wrapping_add(a) as *const i8;
+                let l_end = self.lengths.as_ptr().wrapping_add(b - 1) as *const i8;
+                // SAFETY: prefetching is a hint that never faults; all pointers are in bounds.
+                #[allow(unused_unsafe)]
+                unsafe {
+                    _mm_prefetch(t, _MM_HINT_T0);
+                    _mm_prefetch(l, _MM_HINT_T0);
+                    _mm_prefetch(l_end, _MM_HINT_T0);
+                }
+            }
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        let _ = v;
     }
 }
-impl PartialOrd for Item {
-    fn partial_cmp(&self, o: &Self) -> Option<Ordering> {
-        Some(self.cmp(o))
+
+/// Heap slot of a vertex that is not in the heap.
+const NOT_IN_HEAP: u32 = u32::MAX;
+/// Arity of the indexed heap (measured on a 500k-vertex mesh: 8 is ~8% faster than 4,
+/// 2 is ~40% slower).
+const ARITY: usize = 8;
+
+/// Indexed `ARITY`-ary min-heap on `(distance, vertex)` with decrease-key: one slot per
+/// vertex at most, so no stale duplicates as in a lazy-deletion heap.
+struct IndexedHeap {
+    items: Vec<(f64, u32)>,
+    /// `pos[v]` = slot of `v` in `items`, or `NOT_IN_HEAP`.
+    pos: Vec<u32>,
+}
+
+impl IndexedHeap {
+    fn new(n: usize) -> Self {
+        IndexedHeap {
+            items: Vec::new(),
+            pos: vec![NOT_IN_HEAP; n],
+        }
+    }
+
+    /// Empty the heap (leaving every `pos` at `NOT_IN_HEAP`).
+    fn clear(&mut self) {
+        for &(_, v) in &self.items {
+            self.pos[v as usize] = NOT_IN_HEAP;
+        }
+        self.items.clear();
+    }
+
+    /// Insert `v` with key `d`, or lower its key to `d` (`d` must not exceed its key).
+    #[inline]
+    fn push_or_decrease(&mut self, v: u32, d: f64) {
+        let i = match self.pos[v as usize] {
+            NOT_IN_HEAP => {
+                self.items.push((d, v));
+                self.items.len() - 1
+            }
+            i => i as usize,
+        };
+        self.sift_up(i, (d, v));
+    }
+
+    /// Remove and return the item of least key.
+    #[inline]
+    fn pop(&mut self) -> Option<(f64, u32)> {
+        let last = self.items.pop()?;
+        let top = if self.items.is_empty() {
+            last
+        } else {
+            let top = self.items[0];
+            self.sift_down(last);
+            top
+        };
+        self.pos[top.1 as usize] = NOT_IN_HEAP;
+        Some(top)
+    }
+
+    #[inline]
+    fn sift_up(&mut self, mut i: usize, it: (f64, u32)) {
+        while i > 0 {
+            let p = (i - 1) / ARITY;
+            let q = self.items[p];
+            if it.0 < q.0 {
+                self.items[i] = q;
+                self.pos[q.1 as usize] = i as u32;
+                i = p;
+            } else {
+                break;
+            }
+        }
+        self.items[i] = it;
+        self.pos[it.1 as usize] = i as u32;
+    }
+
+    /// Place `it` at the root and sift it down.
+    #[inline]
+    fn sift_down(&mut self, it: (f64, u32)) {
+        let len = self.items.len();
+        let mut i = 0;
+        loop {
+            let c = ARITY * i + 1;
+            if c >= len {
+                break;
+            }
+            let end = (c + ARITY).min(len);
+            let mut m = c;
+            let mut mk = self.items[c].0;
+            for k in c + 1..end {
+                let kk = self.items[k].0;
+                if kk < mk {
+                    m = k;
+                    mk = kk;
+                }
+            }
+            if mk < it.0 {
+                let q = self.items[m];
+                self.items[i] = q;
+                self.pos[q.1 as usize] = i as u32;
+                i = m;
+            } else {
+                break;
+            }
+        }
+        self.items[i] = it;
+        self.pos[it.1 as usize] = i as u32;
     }
 }
 
@@ -97,7 +233,9 @@ impl PartialOrd for Item {
 struct Scratch {
     dist: Vec<f64>,
     touched: Vec<u32>,
-    heap: BinaryHeap<Item>,
+    heap: IndexedHeap,
+    /// `wanted[v]`: `v` is a target not settled yet (all `false` between runs).
+    wanted: Vec<bool>,
 }
 
 impl Scratch {
@@ -105,49 +243,68 @@ impl Scratch {
         Scratch {
             dist: vec![f64::INFINITY; n],
             touched: Vec::new(),
-            heap: BinaryHeap::new(),
+            heap: IndexedHeap::new(n),
+            wanted: vec![false; n],
         }
     }
 }
 
 /// Dijkstra from `src` until every vertex of `wanted` is settled; distances in `out`
 /// (parallel to `wanted`; `inf` if unreachable).
+///
+/// A vertex's distance is the least `dist[u] + len(u, v)` over the vertices `u` settled
+/// before it, the same f64 sums whatever the heap or the order among equal keys, so
+/// the distances do not depend on them (see the test against the lazy-deletion oracle).
 fn dijkstra_until(g: &EdgeGraph, src: usize, wanted: &[usize], out: &mut [f64], s: &mut Scratch) {
     for &t in &s.touched {
         s.dist[t as usize] = f64::INFINITY;
     }
     s.touched.clear();
     s.heap.clear();
-    // Number of wanted vertices not yet settled (duplicates counted once by `pending`).
-    let mut pending: Vec<usize> = wanted.to_vec();
-    pending.sort_unstable();
-    pending.dedup();
-    let mut remaining = pending.len();
+    // Number of distinct wanted vertices not yet settled.
+    let mut remaining = 0usize;
+    for &t in wanted {
+        if !s.wanted[t] {
+            s.wanted[t] = true;
+            remaining += 1;
+        }
+    }
     s.dist[src] = 0.0;
     s.touched.push(src as u32);
-    s.heap.push(Item(0.0, src as u32));
-    while let Some(Item(du, u)) = s.heap.pop() {
+    s.heap.push_or_decrease(src as u32, 0.0);
+    while let Some((du, u)) = s.heap.pop() {
         let u = u as usize;
-        if du > s.dist[u] {
-            continue;
-        }
-        if pending.binary_search(&u).is_ok() {
+        if s.wanted[u] {
+            s.wanted[u] = false;
             remaining -= 1;
             if remaining == 0 {
                 break;
             }
         }
+        // The next vertex to settle is most likely the new top: fetch the distances
+        // its relaxations will read while `u`'s are done.
+        if let Some(&(_, w)) = s.heap.items.first() {
+            g.prefetch_dist_of_neighbours(w as usize, &s.dist);
+        }
         for e in g.offsets[u]..g.offsets[u + 1] {
             let v = g.targets[e] as usize;
             let nd = du + g.lengths[e];
+            // Never true for a settled `v` (its distance is <= du <= nd).
             if nd < s.dist[v] {
                 if s.dist[v] == f64::INFINITY {
                     s.touched.push(v as u32);
+                    // `v` is settled some front-width of pops from now: fetch its
+                    // adjacency row meanwhile (each row is read once per run, and the
+                    // graph is larger than the cache, so these reads would all miss).
+                    g.prefetch_row(v);
                 }
                 s.dist[v] = nd;
-                s.heap.push(Item(nd, v as u32));
+                s.heap.push_or_decrease(v as u32, nd);
             }
         }
+    }
+    for &t in wanted {
+        s.wanted[t] = false;
     }
     for (o, &t) in out.iter_mut().zip(wanted) {
         *o = s.dist[t];
@@ -210,4 +367,237 @@ pub fn pair_geodesic(
         }
         Ok(res)
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::cmp::Ordering;
+    use std::collections::BinaryHeap;
+
+    /// The former implementation (lazy-deletion binary heap, `binary_search` per pop),
+    /// kept as the oracle.
+    #[derive(Clone, Copy, PartialEq)]
+    struct Item(f64, u32);
+    impl Eq for Item {}
+    impl Ord for Item {
+        fn cmp(&self, o: &Self) -> Ordering {
+            o.0.total_cmp(&self.0).then(o.1.cmp(&self.1))
+        }
+    }
+    impl PartialOrd for Item {
+        fn partial_cmp(&self, o: &Self) -> Option<Ordering> {
+            Some(self.cmp(o))
+        }
+    }
+
+    fn reference_until(g: &EdgeGraph, src: usize, wanted: &[usize]) -> Vec<f64> {
+        let mut dist = vec![f64::INFINITY; g.n_vertices()];
+        let mut heap = BinaryHeap::new();
+        let mut pending: Vec<usize> = wanted.to_vec();
+        pending.sort_unstable();
+        pending.dedup();
+        let mut remaining = pending.len();
+        dist[src] = 0.0;
+        heap.push(Item(0.0, src as u32));
+        while let Some(Item(du, u)) = heap.pop() {
+            let u = u as usize;
+            if du > dist[u] {
+                continue;
+            }
+            if pending.binary_search(&u).is_ok() {
+                remaining -= 1;
+                if remaining == 0 {
+                    break;
+                }
+            }
+            for e in g.offsets[u]..g.offsets[u + 1] {
+                let v = g.targets[e] as usize;
+                let nd = du + g.lengths[e];
+                if nd < dist[v] {
+                    dist[v] = nd;
+                    heap.push(Item(nd, v as u32));
+                }
+            }
+        }
+        wanted.iter().map(|&t| dist[t]).collect()
+    }
+
+    /// Oracle of `pair_geodesic`: one reference run per pair.
+    fn reference_pairs(v: &[f64], f: &[i64], s: &[i64], t: &[i64]) -> Vec<f64> {
+        let g = EdgeGraph::new(v, f).unwrap();
+        s.iter()
+            .zip(t)
+            .map(|(&a, &b)| reference_until(&g, a as usize, &[b as usize])[0])
+            .collect()
+    }
+
+    /// xorshift64*: deterministic test randomness without a dependency.
+    struct Rng(u64);
+    impl Rng {
+        fn next(&mut self) -> u64 {
+            self.0 ^= self.0 >> 12;
+            self.0 ^= self.0 << 25;
+            self.0 ^= self.0 >> 27;
+            self.0.wrapping_mul(0x2545_F491_4F6C_DD1D)
+        }
+        fn below(&mut self, n: usize) -> usize {
+            (self.next() % n as u64) as usize
+        }
+        fn unit(&mut self) -> f64 {
+            (self.next() >> 11) as f64 / (1u64 << 53) as f64
+        }
+    }
+
+    /// Append a `w × h` grid (unit spacing, so many equal edge lengths and tied
+    /// distances unless `jitter > 0`) at offset `x0`, with diagonals in random directions.
+    fn add_grid(
+        v: &mut Vec<f64>,
+        f: &mut Vec<i64>,
+        w: usize,
+        h: usize,
+        x0: f64,
+        jitter: f64,
+        rng: &mut Rng,
+    ) {
+        let base = (v.len() / 3) as i64;
+        for y in 0..h {
+            for x in 0..w {
+                v.push(x0 + x as f64 + jitter * (rng.unit() - 0.5));
+                v.push(y as f64 + jitter * (rng.unit() - 0.5));
+                v.push(jitter * (rng.unit() - 0.5));
+            }
+        }
+        let id = |x: usize, y: usize| base + (y * w + x) as i64;
+        for y in 0..h - 1 {
+            for x in 0..w - 1 {
+                let (a, b, c, d) = (id(x, y), id(x + 1, y), id(x + 1, y + 1), id(x, y + 1));
+                if rng.below(2) == 0 {
+                    f.extend_from_slice(&[a, b, c, a, c, d]);
+                } else {
+                    f.extend_from_slice(&[a, b, d, b, c, d]);
+                }
+            }
+        }
+    }
+
+    /// Random pairs (duplicate sources, duplicate targets, source = target) over `n` vertices.
+    fn random_pairs(n: usize, m: usize, rng: &mut Rng) -> (Vec<i64>, Vec<i64>) {
+        let pool: Vec<i64> = (0..(m / 3).max(2)).map(|_| rng.below(n) as i64).collect();
+        let mut s = Vec::new();
+        let mut t = Vec::new();
+        for _ in 0..m {
+            let a = pool[rng.below(pool.len())];
+            let b = match rng.below(4) {
+                0 => a,
+                1 => pool[rng.below(pool.len())],
+                _ => rng.below(n) as i64,
+            };
+            s.push(a);
+            t.push(b);
+        }
+        (s, t)
+    }
+
+    fn check(v: &[f64], f: &[i64], s: &[i64], t: &[i64]) {
+        let want = reference_pairs(v, f, s, t);
+        for threads in [None, Some(1), Some(2), Some(3), Some(5)] {
+            let got = pair_geodesic(v, f, s, t, threads).unwrap();
+            assert_eq!(got.len(), want.len());
+            for (r, (a, b)) in got.iter().zip(&want).enumerate() {
+                assert_eq!(
+                    a.to_bits(),
+                    b.to_bits(),
+                    "pair {r} ({}, {}), threads {threads:?}",
+                    s[r],
+                    t[r]
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn indexed_heap_matches_lazy_oracle_on_grids_with_ties_and_components() {
+        let mut rng = Rng(0x9E37_79B9_7F4A_7C15);
+        for (case, jitter) in [0.0, 0.0, 0.3, 1e-9].into_iter().enumerate() {
+            let mut v = Vec::new();
+            let mut f = Vec::new();
+            add_grid(&mut v, &mut f, 23 + case, 17, 0.0, jitter, &mut rng);
+            add_grid(&mut v, &mut f, 9, 11, 100.0, jitter, &mut rng);
+            // Isolated vertices (unreachable from everything else).
+            v.extend_from_slice(&[-5.0, -5.0, 0.0, 7.0, -3.0, 1.0]);
+            let n = v.len() / 3;
+            let (s, t) = random_pairs(n, 200, &mut rng);
+            check(&v, &f, &s, &t);
+            let got = pair_geodesic(
+                &v,
+                &f,
+                &[0, 0, (n - 1) as i64],
+                &[(n - 1) as i64, 0, (n - 1) as i64],
+                Some(2),
+            )
+            .unwrap();
+            assert_eq!(got, vec![f64::INFINITY, 0.0, 0.0]);
+        }
+    }
+
+    #[test]
+    fn indexed_heap_matches_lazy_oracle_on_random_meshes() {
+        let mut rng = Rng(12345);
+        for case in 0..6 {
+            let n = 50 + 40 * case;
+            let v: Vec<f64> = (0..3 * n)
+                .map(|_| (rng.below(4) as f64) * 0.5 + if case % 2 == 0 { 0.0 } else { rng.unit() })
+                .collect();
+            // Random triangles (degenerate ones included) among a few clusters of ids.
+            let clusters = 1 + case % 3;
+            let mut f = Vec::new();
+            for _ in 0..n {
+                let c = rng.below(clusters);
+                let lo = c * n / clusters;
+                let hi = (c + 1) * n / clusters;
+                for _ in 0..3 {
+                    f.push((lo + rng.below(hi - lo)) as i64);
+                }
+            }
+            let (s, t) = random_pairs(n, 150, &mut rng);
+            check(&v, &f, &s, &t);
+        }
+    }
+
+    #[test]
+    fn one_run_many_targets_matches_oracle() {
+        // Several targets per run (one `dijkstra_until` per source), reusing the scratch.
+        let mut rng = Rng(77);
+        let mut v = Vec::new();
+        let mut f = Vec::new();
+        add_grid(&mut v, &mut f, 30, 30, 0.0, 0.0, &mut rng);
+        add_grid(&mut v, &mut f, 5, 5, 50.0, 0.0, &mut rng);
+        let g = EdgeGraph::new(&v, &f).unwrap();
+        let n = g.n_vertices();
+        let mut scratch = Scratch::new(n);
+        for _ in 0..40 {
+            let src = rng.below(n);
+            let k = 1 + rng.below(12);
+            let wanted: Vec<usize> = (0..k)
+                .map(|_| if rng.below(5) == 0 { src } else { rng.below(n) })
+                .collect();
+            let mut out = vec![0.0; k];
+            dijkstra_until(&g, src, &wanted, &mut out, &mut scratch);
+            let want = reference_until(&g, src, &wanted);
+            assert_eq!(
+                out.iter().map(|x| x.to_bits()).collect::<Vec<_>>(),
+                want.iter().map(|x| x.to_bits()).collect::<Vec<_>>()
+            );
+            assert!(scratch.wanted.iter().all(|&w| !w));
+            // Left-over heap items are dropped by the next run; then no slot is stale.
+            let mut h = std::mem::replace(&mut scratch.heap, IndexedHeap::new(0));
+            for (i, &(_, v)) in h.items.iter().enumerate() {
+                assert_eq!(h.pos[v as usize], i as u32);
+            }
+            h.clear();
+            assert!(h.pos.iter().all(|&p| p == NOT_IN_HEAP));
+            scratch.heap = h;
+        }
+    }
 }
