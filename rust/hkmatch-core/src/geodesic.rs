@@ -184,13 +184,18 @@ impl IndexedHeap {
             let p = (i - 1) / ARITY;
             let q = self.items[p];
             if it.0 < q.0 {
-                self.items[i] = q;
-                self.pos[q.1 as usize] = i as u32;
+                self.place(i, q);
                 i = p;
             } else {
                 break;
             }
         }
+        self.place(i, it);
+    }
+
+    /// Put `it` in slot `i` and record where it is.
+    #[inline(always)]
+    fn place(&mut self, i: usize, it: (f64, u32)) {
         self.items[i] = it;
         self.pos[it.1 as usize] = i as u32;
     }
@@ -216,16 +221,13 @@ impl IndexedHeap {
                 }
             }
             if mk < it.0 {
-                let q = self.items[m];
-                self.items[i] = q;
-                self.pos[q.1 as usize] = i as u32;
+                self.place(i, self.items[m]);
                 i = m;
             } else {
                 break;
             }
         }
-        self.items[i] = it;
-        self.pos[it.1 as usize] = i as u32;
+        self.place(i, it);
     }
 }
 
