@@ -341,6 +341,42 @@ def _fit(A: np.ndarray, B: np.ndarray, w: np.ndarray, subsampled: bool) -> np.nd
     return np.linalg.solve(Aw.T @ A, Aw.T @ B)
 
 
+def _fitted(
+    lsq: _LeastSquares | None,
+    phi_a: np.ndarray,
+    ids: np.ndarray,
+    phi_b: np.ndarray,
+    images: np.ndarray,
+    wa: np.ndarray,
+    ok: np.ndarray,
+    partial: bool,
+    ki: int,
+) -> np.ndarray:
+    """One direction's functional map: rows ``ids`` of ``phi_a`` onto ``images``.
+
+    The pairs ``ok`` only, weighted by ``wa``; ``images`` index ``phi_b``.
+    """
+    if lsq is not None and ok.all():
+        return lsq.fit(phi_b[images, :ki])
+    return _fit(phi_a[ids[ok], :ki], phi_b[images[ok], :ki], wa[ok], partial)
+
+
+def _mapped(
+    rows: np.ndarray,
+    C: np.ndarray,
+    rows_b: _Rows,
+    phi_b: np.ndarray,
+    nbr_b: np.ndarray | None,
+    ki: int,
+) -> np.ndarray:
+    """The images of ``rows`` under ``C`` among ``rows_b``, polished on ``nbr_b``."""
+    q = rows[:, :ki] @ C
+    images = rows_b.nearest(q, ki)
+    if nbr_b is not None:  # from the samples' nearest onto the whole surface
+        images = _descend(q, phi_b, nbr_b, images)
+    return images
+
+
 class _LeastSquares:
     """``argmin_C ‖√w (Φ[rows, :kᵢ] C − B)‖`` for every ``kᵢ ≤ k``, from one factor.
 
@@ -581,35 +617,7 @@ def refine_map(
     nbr_s = _neighbours(source) if polished else None
     nbr_t = _neighbours(target) if polished else None
 
-    def fit_fwd(T: np.ndarray, ok: np.ndarray, partial: bool, ki: int) -> np.ndarray:
-        """The functional map of the samples' images ``T`` (the pairs ``ok``)."""
-        if lsq_s is not None and ok.all():
-            return lsq_s.fit(phi_t[T, :ki])
-        return _fit(phi_s[sample[ok], :ki], phi_t[T[ok], :ki], w[ok], partial)
-
-    def fit_bwd(T_back: np.ndarray, ki: int) -> np.ndarray:
-        """The functional map back, of the target samples' images ``T_back``."""
-        if lsq_t is not None:
-            return lsq_t.fit(phi_s[T_back, :ki])
-        return _fit(phi_t[data_it, :ki], phi_s[T_back, :ki], w_back, subsampled)
-
-    def go_fwd(C: np.ndarray, ki: int) -> np.ndarray:
-        """The source samples' images under ``C``."""
-        q = rows_s[:, :ki] @ C
-        T = fwd.nearest(q, ki)
-        if nbr_t is not None:  # from the samples' nearest onto the whole surface
-            T = _descend(q, phi_t, nbr_t, T)
-        return T
-
-    def go_bwd(C: np.ndarray, ki: int) -> np.ndarray:
-        """The target samples' images under ``Cᵀ``, the map back."""
-        assert bwd is not None
-        q = rows_t[:, :ki] @ C.T
-        T_back = bwd.nearest(q, ki)
-        if nbr_s is not None:
-            T_back = _descend(q, phi_s, nbr_s, T_back)
-        return T_back
-
+    every_back = np.ones(data_it.size, dtype=bool)  # the map back lands on samples only
     # the iterations alternate small products with the core's searches: one BLAS
     # thread for them (the last step's large product gets the budget back); the two
     # directions of an iteration run at once, on half the threads each
@@ -629,13 +637,25 @@ def refine_map(
                 part = ok & trust[sample]
                 if np.count_nonzero(part) >= 2 * ki:
                     ok, partial = part, True
+            fit_fwd = functools.partial(_fitted, lsq_s, phi_s, sample, phi_t, T, w, ok, partial, ki)
             if T_back is None:
-                C = fit_fwd(T, ok, partial, ki)
+                C = fit_fwd()
             else:
                 # Φt C' ≈ Φs[T'] and C' ≈ Cᵀ: the mean of both fits
                 C, C_back = _threads.both(
-                    functools.partial(fit_fwd, T, ok, partial, ki),
-                    functools.partial(fit_bwd, T_back, ki),
+                    fit_fwd,
+                    functools.partial(
+                        _fitted,
+                        lsq_t,
+                        phi_t,
+                        data_it,
+                        phi_s,
+                        T_back,
+                        w_back,
+                        every_back,
+                        subsampled,
+                        ki,
+                    ),
                 )
                 C = 0.5 * (C + C_back.T)
             if it == 0 and orthogonal_init:
@@ -644,11 +664,12 @@ def refine_map(
             if orientation is not None and not last and ki <= orientation.k:
                 C = orientation.apply(C)
             if not last:
+                go_fwd = functools.partial(_mapped, rows_s, C, fwd, phi_t, nbr_t, ki)
                 if bwd is None:
-                    T = go_fwd(C, ki)
+                    T = go_fwd()
                 else:
                     T, T_back = _threads.both(
-                        functools.partial(go_fwd, C, ki), functools.partial(go_bwd, C, ki)
+                        go_fwd, functools.partial(_mapped, rows_t, C.T, bwd, phi_s, nbr_s, ki)
                     )
             elif not subsampled:
                 out[final] = fwd.nearest(phi_s[final, :ki] @ C, ki)  # data_it is data
