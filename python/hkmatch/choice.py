@@ -527,12 +527,7 @@ def _repair(
     if trusted.all():
         return False
     ref = _coarse(pb, initial, need, trusted=trusted)
-    score = orient.score(ref[orient.query])
-    if sign * score <= sign * c.orientation:
-        return False
-    c.refined, c.orientation, c.trusted = ref, score, trusted
-    c.curvature_error = curv.score(ref)
-    return True
+    return _adopt(c, ref, orient, curv, sign, trusted=trusted, term=c.term, gated=False)
 
 
 def _reorient(
@@ -559,13 +554,33 @@ def _reorient(
     turned back (mesh021 -> mesh045 at 50k: 0.391 -> 0.380).
     """
     ref = _coarse(pb, initial, need, orientation=term)
+    return _adopt(c, ref, orient, curv, term.sign, trusted=None, term=term, gated=True)
+
+
+def _adopt(
+    c: Candidate,
+    ref: np.ndarray,
+    orient: OrientationTest,
+    curv: CurvatureTest,
+    sign: int,
+    *,
+    trusted: np.ndarray | None,
+    term: OrientationTerm | None,
+    gated: bool,
+) -> bool:
+    """Give ``c`` the repaired map ``ref`` if it is better oriented (for ``sign``).
+
+    ``gated``: and only if its curvature error is no worse.  The candidate then takes
+    the map, its scores, the cells it was fitted on (``trusted``) and the orientation
+    term it was refined with (``term``); the result says whether it did.
+    """
     score = orient.score(ref[orient.query])
-    if term.sign * score <= term.sign * c.orientation:
+    if sign * score <= sign * c.orientation:
         return False
     error = curv.score(ref)
-    if error > c.curvature_error:
+    if gated and error > c.curvature_error:
         return False
-    c.refined, c.orientation, c.trusted, c.term = ref, score, None, term
+    c.refined, c.orientation, c.trusted, c.term = ref, score, trusted, term
     c.curvature_error = error
     return True
 
