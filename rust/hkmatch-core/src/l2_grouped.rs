@@ -483,6 +483,14 @@ fn bounds(
     bounds_portable(tile, row, cnorm, pen, qn, gamma, tiny2)
 }
 
+/// One group's bound of [`bounds`]: `(t + s2) − gamma s2 − tiny2 + pen`, `s2 = ‖q₃₂‖² +
+/// ‖c₃₂‖²` (the vector code does the same operations in the same order).
+#[inline(always)]
+fn bound(t: f32, cn: f64, pen: f64, qn: f64, gamma: f64, tiny2: f64) -> f64 {
+    let s2 = qn + cn;
+    (t as f64 + s2) - gamma * s2 - tiny2 + pen
+}
+
 /// [`bounds`] in scalar code (the same operations in the same order).
 fn bounds_portable(
     tile: &[f32],
@@ -494,8 +502,7 @@ fn bounds_portable(
     tiny2: f64,
 ) -> usize {
     for (((b, &t), &cn), &p) in row.iter_mut().zip(tile).zip(cnorm).zip(pen) {
-        let s2 = qn + cn;
-        *b = (t as f64 + s2) - gamma * s2 - tiny2 + p;
+        *b = bound(t, cn, p, qn, gamma, tiny2);
     }
     let (mut k0, mut near) = (usize::MAX, f64::INFINITY);
     for (k, &b) in row.iter().enumerate() {
@@ -548,8 +555,7 @@ unsafe fn bounds_avx2(
         }
     }
     for j in k..g {
-        let s2 = qn + cnorm[j];
-        let b = (tile[j] as f64 + s2) - gamma * s2 - tiny2 + pen[j];
+        let b = bound(tile[j], cnorm[j], pen[j], qn, gamma, tiny2);
         row[j] = b;
         if b < near {
             near = b;
