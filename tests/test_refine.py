@@ -101,7 +101,7 @@ def test_shapes_must_be_shapes(figure_source):
         refine_map(None, figure_source, ident)
 
 
-def _bidirectional_oracle(S, T, T0, k, k0, step):
+def _bidirectional_oracle(S, T, T0, k, k0, step, orthogonal_last=True):
     """Bidirectional ZoomOut written out densely: both maps by brute-force nearest rows."""
     ps, pt = S.spectrum(k).evecs, T.spectrum(k).evecs
     ms, mt = S.laplacian()[1].diagonal(), T.laplacian()[1].diagonal()
@@ -114,22 +114,55 @@ def _bidirectional_oracle(S, T, T0, k, k0, step):
     sizes = list(range(k0, k, step)) + [k]
     for it, ki in enumerate(sizes):
         C = ps[:, :ki].T @ (ms[:, None] * pt[fwd, :ki])
-        if it == 0:
-            U, _, Vt = np.linalg.svd(C)
-            C = U @ Vt
         if back is not None:
             C = 0.5 * (C + (pt[:, :ki].T @ (mt[:, None] * ps[back, :ki])).T)
+        if it == 0 or (orthogonal_last and it == len(sizes) - 1):
+            # the polar factor: the nearest orthogonal matrix
+            U, _, Vt = np.linalg.svd(C)
+            C = U @ Vt
         fwd = nearest(ps[:, :ki] @ C, pt[:, :ki])
         back = nearest(pt[:, :ki] @ C.T, ps[:, :ki])
     return fwd
 
 
-def test_bidirectional_matches_its_dense_oracle(figure_pair, figure_source, figure_target):
+@pytest.mark.parametrize("orthogonal_last", [True, False])
+def test_bidirectional_matches_its_dense_oracle(
+    figure_pair, figure_source, figure_target, orthogonal_last
+):
     noisy = _noisy(figure_target, figure_pair.truth, steps=6)
-    out = refine_map(figure_source, figure_target, noisy, k=K_FIGURE, k0=8, step=4)
-    ref = _bidirectional_oracle(figure_source, figure_target, noisy, K_FIGURE, 8, 4)
+    out = refine_map(
+        figure_source,
+        figure_target,
+        noisy,
+        k=K_FIGURE,
+        k0=8,
+        step=4,
+        orthogonal_last=orthogonal_last,
+    )
+    ref = _bidirectional_oracle(
+        figure_source, figure_target, noisy, K_FIGURE, 8, 4, orthogonal_last=orthogonal_last
+    )
     # float32 products in the fast search may break exact ties differently
     assert np.mean(out == ref) > 0.999
+
+
+@pytest.mark.parametrize("orthogonal_last", [True, False])
+def test_last_projection_matches_the_oracle_where_it_matters(
+    figure_pair, figure_source, figure_target, orthogonal_last
+):
+    # the target stretched along one axis: not an isometry, so its last C is not
+    # orthogonal and the projection changes the map (the pair above is exact either way)
+    stretched = hkmatch.Shape(figure_target.V * np.array([1.0, 1.0, 1.4]), figure_target.F)
+    noisy = _noisy(stretched, figure_pair.truth, steps=6)
+    out = refine_map(
+        figure_source, stretched, noisy, k=K_FIGURE, k0=8, step=4, orthogonal_last=orthogonal_last
+    )
+    ref, other = (
+        _bidirectional_oracle(figure_source, stretched, noisy, K_FIGURE, 8, 4, orthogonal_last=o)
+        for o in (orthogonal_last, not orthogonal_last)
+    )
+    assert np.mean(out == ref) > 0.999
+    assert np.mean(other != ref) > 0.01
 
 
 def test_grouped_searches_change_no_map(figure_pair, figure_source, figure_target, monkeypatch):

@@ -497,6 +497,7 @@ def _coarse(pb: Problem, initial: np.ndarray, need: np.ndarray, **kwargs: object
         max_vertices=POOL_REFINE_VERTICES,
         points=need,
         polish=False,
+        orthogonal_last=False,
         **kwargs,  # type: ignore[arg-type]
     )
 

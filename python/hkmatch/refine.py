@@ -437,6 +437,7 @@ def refine_map(
     k0: int | None = None,
     step: int | None = None,
     orthogonal_init: bool = True,
+    orthogonal_last: bool = True,
     max_vertices: int | None = None,
     points: Any = None,
     bidirectional: bool = True,
@@ -465,6 +466,15 @@ def refine_map(
         default ``max(1, k // 25)``, i.e. 4 for ``k = 100``).
     orthogonal_init : bool
         Project the first functional map onto the orthogonal matrices (default).
+    orthogonal_last : bool
+        Replace the last functional map, the one that maps every vertex, by the
+        nearest orthogonal matrix (its polar factor, ``U Vᵀ`` of its SVD; default).
+        Near-isometric shapes of the same area have an orthogonal ``C``, but the fit
+        to a noisy map shrinks its high-frequency part (on SCAPE mesh000 → mesh037
+        the singular values of the last ``C`` fall to 0.81 at the 10th percentile),
+        which pulls every image towards the centre of the target's embedding.
+        :mod:`hkmatch.choice` keeps the fitted map for the pool's coarse refinements,
+        whose maps its bars were measured on.
     max_vertices : int, optional
         When the source has more referenced vertices than this, the iterations
         below ``k`` run on ``max_vertices`` source vertices spread over the surface
@@ -658,7 +668,7 @@ def refine_map(
                     ),
                 )
                 C = 0.5 * (C + C_back.T)
-            if it == 0 and orthogonal_init:
+            if (it == 0 and orthogonal_init) or (last and orthogonal_last):
                 U, _, Vt = np.linalg.svd(C)
                 C = U @ Vt
             if orientation is not None and not last and ki <= orientation.k:
