@@ -88,6 +88,23 @@ def test_from_trimesh_and_arrays_agree():
     np.testing.assert_allclose(face_areas(a.V_normalized, a.F).sum(), 1.0)
 
 
+def test_face_areas_equal_the_norm_of_the_cross_product_bit_for_bit():
+    # the per-coordinate fast path against the textbook formula (its oracle), on
+    # random triangles at several scales, with degenerate and repeated-vertex ones
+    rng = np.random.default_rng(3)
+    V = rng.normal(size=(500, 3)) * 10.0 ** rng.integers(-6, 6, size=(500, 1))
+    F = rng.integers(0, 500, size=(3000, 3))
+    F[:10, 1] = F[:10, 0]  # two corners the same: area 0
+    V[F[10:20, 2]] = 0.5 * (V[F[10:20, 0]] + V[F[10:20, 1]])  # collinear
+    oracle = 0.5 * np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1)
+    got = face_areas(V, F)
+    np.testing.assert_array_equal(got, oracle)
+    assert got.dtype == np.float64 and got.shape == (3000,)
+    assert np.all(got[:10] == 0.0) and np.all(got[10:20] < 1e-9 * got.max())
+    assert face_areas(V, F[:0]).shape == (0,)
+    np.testing.assert_array_equal(face_areas(V, F.astype(np.int32)), oracle)
+
+
 # -- bad input ---------------------------------------------------------------------
 @pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
 def test_non_finite_coordinates(bad):
