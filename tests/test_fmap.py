@@ -345,3 +345,56 @@ def test_orientation_operators_on_a_part_of_the_faces(figure_source):
     assert 0 < rel < 0.1
     # the area ratio scales the estimate: without it the part's sum is ~3/4 of the whole
     assert abs(np.linalg.norm(part) / np.linalg.norm(full) - 1) < 0.1
+
+
+def test_fits_integrate_their_operators_on_at_most_fit_faces(
+    figure_source, figure_permuted, monkeypatch
+):
+    """Up to FIT_FACES faces the fits read every face; above, the operators of the faces
+    spread over the surface (the same sample for every call on a shape), and the maps stay
+    close to the full integral's."""
+    tgt, truth = figure_permuted
+    pb = _Problem(figure_source, tgt, K_FIGURE, 16, None)
+    t = fmap.descriptor_times(pb.times)
+    src_lm = np.array([2, 1019, 1160, 1989])
+    sets = [np.stack([src_lm, truth[src_lm]], axis=1)]
+    n_faces = len(fmap._face_frame(figure_source)[0])
+    assert n_faces <= fmap.FIT_FACES  # the test figure: every face, as before the cap
+    full = fmap.fit_sets(figure_source, tgt, pb.ss, pb.ts, sets, t)[0]
+    Ds = fmap.landmark_descriptors(figure_source, pb.ss, src_lm, t)
+    Dt = fmap.landmark_descriptors(tgt, pb.ts, truth[src_lm], t)
+    full_w = fmap.fit_descriptors(figure_source, tgt, pb.ss, pb.ts, Ds, Dt)
+
+    part = (3 * n_faces) // 4
+    calls = []
+    real = fmap.orientation_operators
+
+    def spy(shape, spectrum, descriptors, k, max_faces=None):
+        calls.append(max_faces)
+        return real(shape, spectrum, descriptors, k, max_faces=max_faces)
+
+    monkeypatch.setattr(fmap, "FIT_FACES", part)
+    monkeypatch.setattr(fmap, "orientation_operators", spy)
+    capped = fmap.fit_sets(figure_source, tgt, pb.ss, pb.ts, sets, t)[0]
+    capped_w = fmap.fit_descriptors(figure_source, tgt, pb.ss, pb.ts, Ds, Dt)
+    assert calls == [part] * 4
+    for a, b in ((capped, full), (capped_w, full_w)):
+        rel = np.linalg.norm(a - b) / np.linalg.norm(b)
+        assert 0 < rel < 0.05
+    # the oracle: the same fit with the operators of the sampled faces passed in
+    kk = min(fmap.FIT_K, pb.ss.k, pb.ts.k)
+    ms = figure_source.laplacian()[1].diagonal()
+    mt = tgt.laplacian()[1].diagonal()
+    norm = fmap._m_norms(ms, Ds)
+    As = pb.ss.evecs[:, :kk].T @ (ms[:, None] * (Ds / norm))
+    At = pb.ts.evecs[:, :kk].T @ (mt[:, None] * (Dt / norm))
+    ops = (
+        real(figure_source, pb.ss, Ds / norm, kk, max_faces=part),
+        real(tgt, pb.ts, Dt / norm, kk, max_faces=part),
+    )
+    want = fmap._solve(As, At, pb.ss.evals, pb.ts.evals, kk, 1, ops)
+    np.testing.assert_allclose(capped_w, want, rtol=0, atol=1e-12 * np.abs(want).max())
+    # one face sample per shape and size, reused
+    pick, scale = fmap._face_sample(figure_source, part)
+    assert fmap._face_sample(figure_source, part)[0] is pick
+    assert len(pick) == part and scale > 1.0

@@ -96,7 +96,8 @@ def test_face_areas_equal_the_norm_of_the_cross_product_bit_for_bit():
     F = rng.integers(0, 500, size=(3000, 3))
     F[:10, 1] = F[:10, 0]  # two corners the same: area 0
     V[F[10:20, 2]] = 0.5 * (V[F[10:20, 0]] + V[F[10:20, 1]])  # collinear
-    oracle = 0.5 * np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1)
+    e1, e2 = V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]
+    oracle = 0.5 * np.linalg.norm(np.cross(e1, e2), axis=1)
     got = face_areas(V, F)
     np.testing.assert_array_equal(got, oracle)
     assert got.dtype == np.float64 and got.shape == (3000,)

@@ -45,6 +45,11 @@ __all__ = [
 
 #: eigenpairs of the coarse orientation-aware fit (ZoomOut refines from there)
 FIT_K = 30
+#: the fits' orientation operators are integrated on at most this many faces (every
+#: face of a mesh up to about 100k vertices; a larger one, e.g. 500k vertices and 1M
+#: faces, on this many spread over it: the integrand is smooth on the scale of the
+#: FIT_K-th eigenfunction, and the operators cost O(faces · descriptors · FIT_K²))
+FIT_FACES = 200_000
 #: weight of the Laplacian commutativity term
 W_LAPLACIAN = 0.1
 #: weight of the orientation term (relative to the descriptor term, with the
@@ -77,6 +82,22 @@ def _face_frame(shape: Shape) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
             0.5 * dbl[ok],
         )
     return shape._derived["fmap_faces"]  # type: ignore[no-any-return]
+
+
+def _face_sample(shape: Shape, m: int) -> tuple[np.ndarray, float]:
+    """``m`` faces of :func:`_face_frame` spread over the surface, and the area ratio.
+
+    Stratified along a Z-order curve of their centroids; the ratio is the total area
+    over theirs.  Shape-only: computed once per shape and ``m``.
+    """
+    key = f"fmap_face_sample:{m}"
+    if key not in shape._derived:
+        from .refine import _subsample
+
+        F, _, area = _face_frame(shape)
+        pick = _subsample(shape.V_normalized[F].mean(axis=1), np.arange(len(F)), m)
+        shape._derived[key] = (pick, float(area.sum() / area[pick].sum()))
+    return shape._derived[key]  # type: ignore[no-any-return]
 
 
 def orientation_operators(
@@ -119,14 +140,10 @@ def orientation_operators(
     -------
     (d, k, k) float64
     """
-    F, _, area = _face_frame(shape)
+    F = _face_frame(shape)[0]
     scale = 1.0
     if max_faces is not None and len(F) > max_faces:
-        from .refine import _subsample
-
-        V = shape.V_normalized
-        pick = _subsample(V[F].mean(axis=1), np.arange(len(F)), int(max_faces))
-        scale = float(area.sum() / area[pick].sum())
+        pick, scale = _face_sample(shape, int(max_faces))
         F = F[pick]
     ops = _core.orientation_operators(
         np.ascontiguousarray(F, dtype=np.int64),
@@ -268,8 +285,8 @@ def fit_sets(
     At = ts.evecs[:, :kk].T @ (mt[:, None] * Dt)
     Os = Ot = None
     if orientation:
-        Os = orientation_operators(source, ss, Ds, kk)
-        Ot = orientation_operators(target, ts, Dt, kk)
+        Os = orientation_operators(source, ss, Ds, kk, max_faces=FIT_FACES)
+        Ot = orientation_operators(target, ts, Dt, kk, max_faces=FIT_FACES)
     fits = []
     for lm in lms:
         # the set's columns in fit()'s order: time j of landmark pair l at j·L + l
@@ -320,8 +337,8 @@ def fit_descriptors(
     operators = None
     if orientation:
         operators = (
-            orientation_operators(source, ss, Ds, k),
-            orientation_operators(target, ts, Dt, k),
+            orientation_operators(source, ss, Ds, k, max_faces=FIT_FACES),
+            orientation_operators(target, ts, Dt, k, max_faces=FIT_FACES),
         )
     return _solve(As, At, ss.evals, ts.evals, k, orientation, operators)
 
