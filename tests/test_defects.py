@@ -256,6 +256,86 @@ def test_non_orientable_component_is_reported():
         s.vertex_normals()
 
 
+def _orient_oracle(F, areas):
+    """The winding repair as first written (a lexsort of (lo, hi) half-edges, the set of
+    every face from a second connected-components pass on the face graph): the oracle
+    of ``shape._orient``."""
+    from scipy.sparse import csgraph
+
+    m = len(F)
+    a = F.reshape(-1)
+    b = F[:, [1, 2, 0]].reshape(-1)
+    face = np.repeat(np.arange(m), 3)
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    forward = a < b
+    order = np.lexsort((hi, lo))
+    lo, hi, face, forward = lo[order], hi[order], face[order], forward[order]
+    start = np.r_[True, (lo[1:] != lo[:-1]) | (hi[1:] != hi[:-1])]
+    gid = np.cumsum(start) - 1
+    size = np.bincount(gid)
+    first = np.flatnonzero(start)
+    pair = first[size[gid[first]] == 2]
+    f, g = face[pair], face[pair + 1]
+    same = forward[pair] == forward[pair + 1]
+    u = np.concatenate([f, f + m])
+    v = np.concatenate([np.where(same, g + m, g), np.where(same, g, g + m)])
+    G = sp.coo_matrix((np.ones(len(u), dtype=bool), (u, v)), shape=(2 * m, 2 * m))
+    _, lab = csgraph.connected_components(G, directed=False)
+    H = sp.coo_matrix((np.ones(len(f), dtype=bool), (f, g)), shape=(m, m))
+    _, comp = csgraph.connected_components(H, directed=False)
+    bad_comp = np.zeros(int(comp.max()) + 1, dtype=bool)
+    bad_comp[comp[lab[:m] == lab[m:]]] = True
+    root = np.zeros(len(bad_comp), dtype=np.int64)
+    root[comp[::-1]] = np.arange(m)[::-1]
+    rel = lab[:m] != lab[root[comp]]
+    flipped_area = np.bincount(comp, weights=np.where(rel, areas, 0.0), minlength=len(root))
+    kept_area = np.bincount(comp, weights=np.where(rel, 0.0, areas), minlength=len(root))
+    flip = rel ^ (flipped_area > kept_area)[comp]
+    flip &= ~bad_comp[comp]
+    out = F.copy()
+    out[flip] = out[flip][:, ::-1]
+    return out, int(np.count_nonzero(flip)), int(np.count_nonzero(bad_comp[comp]))
+
+
+def test_winding_repair_matches_its_oracle(clean):
+    """Flipped faces on several components, a Möbius strip, non-manifold fins, isolated
+    faces and vertex ids stored out of order: the same faces re-wound, the same counts."""
+    from hkmatch.laplacian import face_areas
+    from hkmatch.shape import _orient
+
+    V, F = clean
+    rng = np.random.default_rng(5)
+    Vm, Fm = _moebius()
+    Vf, Ff = nonmanifold_fin(V, F)
+    cases = [
+        (V, F),
+        flipped_winding(V, F, fraction=0.3, seed=1),
+        flipped_winding(V, F, fraction=0.7, seed=2),
+        (Vm, Fm),
+        (Vf, Ff),
+        # two copies, one inside out, plus the strip and an isolated triangle
+        (
+            np.vstack([V, V + 3.0, Vm + 9.0]),
+            np.vstack([F, F[:, ::-1] + len(V), Fm + 2 * len(V), [[0, len(V), 2 * len(V)]]]),
+        ),
+    ]
+    for Vc, Fc in list(cases):
+        perm = rng.permutation(len(Vc))  # ids out of order
+        inv = np.empty_like(perm)
+        inv[perm] = np.arange(len(Vc))
+        cases.append((Vc[perm], inv[Fc]))
+    for Vc, Fc in cases:
+        Fc = np.asarray(Fc, dtype=np.int64)
+        areas = face_areas(Vc, Fc)
+        got, want = _orient(Fc, areas), _orient_oracle(Fc, areas)
+        np.testing.assert_array_equal(got[0], want[0])
+        assert got[1:] == want[1:]
+    # the repair does something on these: faces turned, a non-orientable part found
+    assert _orient(cases[1][1], face_areas(*cases[1]))[1] > 0
+    assert _orient(Fm, face_areas(Vm, Fm))[2] == len(Fm)
+    assert _orient(F[:0], np.zeros(0))[0].shape == (0, 3)
+
+
 # -- non-manifold ----------------------------------------------------------------------
 @pytest.mark.parametrize("make", [nonmanifold_fin, bowtie], ids=["fin", "bowtie"])
 def test_non_manifold_parts_are_used_as_they_are(clean, figure_permuted, make):
