@@ -106,6 +106,31 @@ def test_face_areas_equal_the_norm_of_the_cross_product_bit_for_bit():
     np.testing.assert_array_equal(face_areas(V, F.astype(np.int32)), oracle)
 
 
+def test_vertex_normals_equal_the_corner_sums_bit_for_bit():
+    # the bincount fast path against np.add.at corner by corner (its oracle), on a
+    # bumpy sphere with its ids out of order and four vertices that take no part
+    V, F = bumpy_sphere([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]], [0.3, 0.2], subdivisions=2)
+    rng = np.random.default_rng(4)
+    perm = rng.permutation(len(V))
+    inv = np.empty_like(perm)
+    inv[perm] = np.arange(len(V))
+    V, F = V[perm], inv[F]
+    V = np.vstack([V, [[5.0, 5.0, 5.0]], V[F[:3, 0]]])  # unreferenced (three coincident)
+    s = quiet_shape(V, F)
+    Vs, Fo = s.V, s.oriented_faces()
+    fn = np.cross(Vs[Fo[:, 1]] - Vs[Fo[:, 0]], Vs[Fo[:, 2]] - Vs[Fo[:, 0]])
+    vn = np.zeros_like(Vs)
+    for c in range(3):
+        np.add.at(vn, Fo[:, c], fn)
+    vn = vn[s.representative]
+    norm = np.linalg.norm(vn, axis=1, keepdims=True)
+    want = vn / np.where(norm > 0, norm, 1.0)
+    got = s.vertex_normals()
+    np.testing.assert_array_equal(got, want)
+    assert np.all(got[len(perm) :] == 0.0)  # take no part
+    np.testing.assert_allclose(np.linalg.norm(got[: len(perm)], axis=1), 1.0)
+
+
 # -- bad input ---------------------------------------------------------------------
 @pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
 def test_non_finite_coordinates(bad):
