@@ -512,3 +512,30 @@ def test_orientation_term_scales_each_shapes_own_operators(figure_source, figure
     np.testing.assert_allclose(term.target, want_t, rtol=0, atol=1e-12 * np.abs(want_t).max())
     # shape-only: the second pair of the same shapes reads them again
     assert _shape_operators(figure_source, pb.ss, k) is _shape_operators(figure_source, pb.ss, k)
+
+
+def test_farthest_point_sampling_matches_its_oracle():
+    """The per-column distances pick the samples of ``norm(points - points[c], axis=1)``
+    (the oracle, written as first), ties included (duplicated points, a grid)."""
+    from hkmatch.choice import _fps
+
+    def oracle(points, n, start=0):
+        n = min(n, len(points))
+        chosen = np.empty(n, dtype=np.int64)
+        chosen[0] = start
+        d = np.linalg.norm(points - points[start], axis=1)
+        for i in range(1, n):
+            c = int(np.argmax(d))
+            chosen[i] = c
+            d = np.minimum(d, np.linalg.norm(points - points[c], axis=1))
+        return chosen
+
+    rng = np.random.default_rng(8)
+    cloud = rng.normal(size=(3000, 3)) * [1.0, 1e-3, 1e3]
+    grid = np.stack(np.meshgrid(*[np.arange(6.0)] * 3), axis=-1).reshape(-1, 3)
+    twice = np.vstack([cloud[:500], cloud[:500]])
+    for pts, n, start in ((cloud, 200, 0), (grid, 60, 17), (twice, 40, 3), (grid[:5], 9, 0)):
+        got = _fps(pts, n, start)
+        np.testing.assert_array_equal(got, oracle(pts, n, start))
+    got = _fps(cloud, 50)
+    assert len(np.unique(got)) == 50 and got[0] == 0
