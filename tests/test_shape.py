@@ -11,7 +11,7 @@ import scipy.linalg
 import trimesh
 from conftest import bumpy_sphere, icosphere, quiet_shape
 from hkmatch import InputError, Shape, ShapeWarning
-from hkmatch.laplacian import cotangent_laplacian, face_areas, mass_matrix
+from hkmatch.laplacian import cotangent_laplacian, face_areas, face_normals, mass_matrix
 from hkmatch.shape import Spectrum
 
 
@@ -88,7 +88,7 @@ def test_from_trimesh_and_arrays_agree():
     np.testing.assert_allclose(face_areas(a.V_normalized, a.F).sum(), 1.0)
 
 
-def test_face_areas_equal_the_norm_of_the_cross_product_bit_for_bit():
+def test_face_areas_and_normals_equal_the_cross_product_bit_for_bit():
     # the per-coordinate fast path against the textbook formula (its oracle), on
     # random triangles at several scales, with degenerate and repeated-vertex ones
     rng = np.random.default_rng(3)
@@ -104,6 +104,9 @@ def test_face_areas_equal_the_norm_of_the_cross_product_bit_for_bit():
     assert np.all(got[:10] == 0.0) and np.all(got[10:20] < 1e-9 * got.max())
     assert face_areas(V, F[:0]).shape == (0,)
     np.testing.assert_array_equal(face_areas(V, F.astype(np.int32)), oracle)
+    # the normals they come from: np.cross of the two edges, bit for bit
+    np.testing.assert_array_equal(face_normals(V, F), np.cross(e1, e2))
+    assert face_normals(V, F[:0]).shape == (0, 3)
 
 
 def test_vertex_normals_equal_the_corner_sums_bit_for_bit():

@@ -32,6 +32,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import _core, _threads
+from .laplacian import face_normals
 from .shape import Shape, Spectrum, outward_normals
 
 __all__ = [
@@ -68,7 +69,7 @@ def _face_frame(shape: Shape) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     if "fmap_faces" not in shape._derived:
         V = shape.V_normalized
         F = shape.oriented_faces()
-        fn = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+        fn = face_normals(V, F)
         out = outward_normals(shape)
         s = np.sign(np.einsum("ij,ij->i", fn, out[F[:, 0]] + out[F[:, 1]] + out[F[:, 2]]))
         s[s == 0] = 1.0

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-__all__ = ["cotangent_laplacian", "degenerate_faces", "face_areas", "mass_matrix"]
+__all__ = ["cotangent_laplacian", "degenerate_faces", "face_areas", "face_normals", "mass_matrix"]
 
 
 def face_areas(V: np.ndarray, F: np.ndarray) -> np.ndarray:
@@ -23,15 +23,32 @@ def face_areas(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     (m,) float64
         Triangle areas (zero for degenerate triangles).
     """
-    # per coordinate (contiguous columns, gathered once each): the same operations in
-    # the same order as ``norm(cross(V[j] - V[i], V[k] - V[i]), axis=1)``, 3x faster
+    # the same operations in the same order as ``0.5 * norm(face_normals(V, F), axis=1)``,
+    # 3x faster on the columns
+    cx, cy, cz = _cross_columns(V, F)
+    return 0.5 * np.sqrt(cx * cx + cy * cy + cz * cz)
+
+
+def face_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """``(V[j] − V[i]) × (V[k] − V[i])`` of every triangle ``(i, j, k)``, ``(m, 3)``.
+
+    Not normalised: its length is twice the triangle's area (zero when degenerate).
+    Bit for bit ``np.cross`` of the two edges.
+    """
+    return np.stack(_cross_columns(V, F), axis=1)
+
+
+def _cross_columns(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The three coordinates of :func:`face_normals`, from contiguous columns.
+
+    The operations of ``np.cross`` of the two edges in the same order, without its copies.
+    """
     X, Y, Z = np.ascontiguousarray(np.asarray(V, dtype=np.float64).T)
     i, j, k = np.ascontiguousarray(np.asarray(F).T)
     ax, ay, az = X[i], Y[i], Z[i]
     ux, uy, uz = X[j] - ax, Y[j] - ay, Z[j] - az
     vx, vy, vz = X[k] - ax, Y[k] - ay, Z[k] - az
-    cx, cy, cz = uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx
-    return 0.5 * np.sqrt(cx * cx + cy * cy + cz * cz)
+    return uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx
 
 
 def degenerate_faces(V: np.ndarray, F: np.ndarray) -> np.ndarray:

@@ -31,6 +31,7 @@ from typing import Any, Union
 import numpy as np
 
 from ._atomic import write_atomic
+from .laplacian import face_areas
 from .shape import InputError, Shape, as_shape
 
 __all__ = [
@@ -170,7 +171,7 @@ def _geometry(shape: Shape) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     if hit is not None and hit[0] is shape.V and hit[1] is shape.F:
         return hit[2], hit[3], hit[4]
     V, F = shape.V, shape.F
-    a = 0.5 * np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1)
+    a = face_areas(V, F)
     w = np.bincount(F.ravel(), weights=np.repeat(a / 3.0, 3), minlength=shape.n_vertices)
     mask = np.zeros(shape.n_vertices, dtype=bool)
     mask[F.ravel()] = True

@@ -23,6 +23,7 @@ import scipy.sparse.linalg as spla
 from .laplacian import (
     degenerate_faces,
     face_areas,
+    face_normals,
     filled_laplacian,
     hole_loops,
 )
@@ -546,7 +547,7 @@ class Shape:
         """
         if "normals" not in self._derived:
             V, F = self.V, self.oriented_faces()
-            fn = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+            fn = face_normals(V, F)
             # every face's normal added at its corners, corner 0 of every face first:
             # bincount adds in its input's order, the sums of np.add.at per corner
             # (bit for bit), 10x faster on a million faces
