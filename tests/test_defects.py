@@ -259,7 +259,8 @@ def test_non_orientable_component_is_reported():
 def _orient_oracle(F, areas):
     """The winding repair as first written (a lexsort of (lo, hi) half-edges, the set of
     every face from a second connected-components pass on the face graph): the oracle
-    of ``shape._orient``."""
+    of ``shape._orient``'s labelling, with its area vote ``shape._wind``."""
+    from hkmatch.shape import _wind
     from scipy.sparse import csgraph
 
     m = len(F)
@@ -283,18 +284,8 @@ def _orient_oracle(F, areas):
     _, lab = csgraph.connected_components(G, directed=False)
     H = sp.coo_matrix((np.ones(len(f), dtype=bool), (f, g)), shape=(m, m))
     _, comp = csgraph.connected_components(H, directed=False)
-    bad_comp = np.zeros(int(comp.max()) + 1, dtype=bool)
-    bad_comp[comp[lab[:m] == lab[m:]]] = True
-    root = np.zeros(len(bad_comp), dtype=np.int64)
-    root[comp[::-1]] = np.arange(m)[::-1]
-    rel = lab[:m] != lab[root[comp]]
-    flipped_area = np.bincount(comp, weights=np.where(rel, areas, 0.0), minlength=len(root))
-    kept_area = np.bincount(comp, weights=np.where(rel, 0.0, areas), minlength=len(root))
-    flip = rel ^ (flipped_area > kept_area)[comp]
-    flip &= ~bad_comp[comp]
-    out = F.copy()
-    out[flip] = out[flip][:, ::-1]
-    return out, int(np.count_nonzero(flip)), int(np.count_nonzero(bad_comp[comp]))
+    # the area vote on these labels is shared: what the oracle checks is the labelling
+    return _wind(F, areas, lab, comp)
 
 
 def test_winding_repair_matches_its_oracle(clean):

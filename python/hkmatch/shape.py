@@ -926,6 +926,19 @@ def _orient(F: np.ndarray, areas: np.ndarray) -> tuple[np.ndarray, int, int]:
     # component of the signed graph or in a component and its mirror, so the smaller
     # of their two labels names the set
     comp = np.unique(np.minimum(lab[:m], lab[m:]), return_inverse=True)[1].reshape(-1)
+    return _wind(F, areas, lab, comp)
+
+
+def _wind(
+    F: np.ndarray, areas: np.ndarray, lab: np.ndarray, comp: np.ndarray
+) -> tuple[np.ndarray, int, int]:
+    """The area vote of :func:`_orient`: each edge-connected set keeps its major winding.
+
+    ``lab`` labels the components of the signed face graph (face ``f`` is node ``f``, its
+    reversal node ``f + m``), ``comp`` the edge-connected sets numbered from 0; the result
+    does not depend on how either is numbered.
+    """
+    m = len(F)
     bad_comp = np.zeros(int(comp.max()) + 1, dtype=bool)
     bad_comp[comp[lab[:m] == lab[m:]]] = True
     root = np.zeros(len(bad_comp), dtype=np.int64)
