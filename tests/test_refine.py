@@ -408,3 +408,51 @@ def test_orientation_aware_refinement_turns_a_folded_half_back(
     assert _mean_error(tgt, turned, truth, pts) < 0.005
     kept = refine_map(src, tgt, truth, orientation=term, **kw)
     assert _mean_error(tgt, kept, truth, pts) < 0.005
+
+
+@pytest.mark.parametrize("max_vertices", [None, 800])
+def test_points_refine_just_their_matched_vertices(
+    figure_pair, figure_source, figure_target, max_vertices
+):
+    # unordered, repeated, and some of them unmatched (-1): the last step maps the
+    # sorted distinct matched points (np.intersect1d, the oracle), each as the whole
+    # map does; every other vertex keeps its initial image
+    noisy = _noisy(figure_target, figure_pair.truth, steps=6)
+    noisy[:20] = -1
+    n = figure_source.n_vertices
+    full = refine_map(figure_source, figure_target, noisy, k=K_FIGURE, max_vertices=max_vertices)
+    pts = np.random.default_rng(1).integers(0, n, 300)
+    pts = np.concatenate([pts, pts[:50], np.arange(10)])
+    some = refine_map(
+        figure_source, figure_target, noisy, k=K_FIGURE, max_vertices=max_vertices, points=pts
+    )
+    want = np.intersect1d(np.flatnonzero(figure_source.referenced & (noisy >= 0)), pts)
+    assert 250 < want.size < 300
+    np.testing.assert_array_equal(some[want], full[want])
+    rest = np.setdiff1d(np.arange(n), want)
+    np.testing.assert_array_equal(some[rest], noisy[rest])
+    assert np.any(some[want] != noisy[want])
+
+
+def test_samples_are_cached_per_shape_and_candidate_set(figure_source, monkeypatch):
+    # the cached sample against the sampling it caches (its oracle)
+    s = hkmatch.Shape(figure_source.V, figure_source.F)
+    every = np.flatnonzero(s.referenced)
+    a = refine._sample(s, every, 500)
+    np.testing.assert_array_equal(a, refine._subsample(s.V, every, 500))
+    assert refine._sample(s, every.copy(), 500) is a  # the same set: read once
+    assert not a.flags.writeable
+    with pytest.raises(ValueError, match="read-only"):
+        a[0] = 0
+    half = every[::2]
+    b = refine._sample(s, half, 500)
+    np.testing.assert_array_equal(b, refine._subsample(s.V, half, 500))
+    assert not np.array_equal(a, b)
+    np.testing.assert_array_equal(refine._sample(s, every, 400), refine._subsample(s.V, every, 400))
+    assert refine._sample(s, half, 10**6) is half  # all of them: nothing to sample
+    # at most SAMPLES_KEPT per shape, the oldest dropped first
+    monkeypatch.setattr(refine, "SAMPLES_KEPT", 2)
+    c = refine._sample(s, every[1:], 500)
+    assert len(s._derived["samples"]) == 2
+    assert refine._sample(s, every[1:], 500) is c
+    assert refine._sample(s, every, 500) is not a

@@ -58,7 +58,7 @@ from scipy.spatial import cKDTree
 
 from . import _threads, fmap
 from .propagation import Problem, pointwise
-from .refine import OrientationTerm, _subsample, read_rows, refine_map
+from .refine import OrientationTerm, _sample, read_rows, refine_map
 from .shape import Shape, Spectrum, outward_normals
 
 __all__ = [
@@ -392,7 +392,7 @@ class CurvatureTest:
     def __init__(
         self, src: Shape, tgt: Shape, spectrum: Spectrum, n_samples: int = CURVATURE_SAMPLES
     ) -> None:
-        self.points = _subsample(src.V, np.flatnonzero(src.referenced), n_samples)
+        self.points = _sample(src, np.flatnonzero(src.referenced), n_samples)
         t = curvature_time(spectrum)
         self.c_src = mean_curvature(src, t)[self.points]
         self.c_tgt = mean_curvature(tgt, t)

@@ -153,7 +153,7 @@ def pointwise(pb: Problem, C: np.ndarray, rows: np.ndarray | None = None) -> np.
     each shape; every vertex starts from the image of its nearest sample (in 3-D)
     and descends on the target's edge graph, ``O(n)`` instead of ``O(n_s n_t)``.
     """
-    from .refine import _from_samples, _nearest, _Rows, _subsample
+    from .refine import _from_samples, _nearest, _Rows, _sample
 
     kf = C.shape[0]
     full = np.full(pb.src.n_vertices, -1, dtype=np.int64)
@@ -165,8 +165,8 @@ def pointwise(pb: Problem, C: np.ndarray, rows: np.ndarray | None = None) -> np.
     if len(pb.s_ids) * len(pb.t_ids) <= POINTWISE_DIRECT:
         full[pb.s_ids] = pb.t_ids[_nearest(pb.ss.evecs[pb.s_ids, :kf] @ C, phi_t[pb.t_ids])]
         return full
-    ss = _subsample(pb.src.V, pb.s_ids, POINTWISE_SAMPLES)
-    ts = _subsample(pb.tgt.V, pb.t_ids, POINTWISE_SAMPLES)
+    ss = _sample(pb.src, pb.s_ids, POINTWISE_SAMPLES)
+    ts = _sample(pb.tgt, pb.t_ids, POINTWISE_SAMPLES)
     # the target samples' groups on the whole spectrum: those of the refinement's samples
     data = _Rows(pb.tgt, pb.ts.evecs, ts, pb.ts.evecs.shape[1])
     full[pb.s_ids] = _from_samples(pb.src, pb.tgt, pb.ss.evecs, pb.ts.evecs, C, ss, data, pb.s_ids)

@@ -312,6 +312,33 @@ def _neighbour_table(shape: Shape) -> np.ndarray:
     return table
 
 
+#: distinct (candidate set, size) samples a shape keeps for :func:`_sample`, oldest dropped
+SAMPLES_KEPT = 8
+
+
+def _sample(shape: Shape, candidates: np.ndarray, m: int) -> np.ndarray:
+    """:func:`_subsample` of ``shape.V``, cached per shape, candidate set and ``m``.
+
+    Shape-only whenever the candidates are (most often every referenced vertex): the
+    pool's refinements, the final refinement, the pointwise searches and the curvature
+    test of a pair, and every pair of a batch, read the same few samples.  The result
+    is read-only; at most :data:`SAMPLES_KEPT` are kept per shape.
+    """
+    if m >= candidates.size:
+        return candidates
+    c = np.ascontiguousarray(candidates, dtype=np.int64)
+    key = (int(m), hashlib.blake2b(c.tobytes(), digest_size=16).digest())
+    kept = shape._derived.setdefault("samples", {})
+    hit = kept.get(key)
+    if hit is None:
+        hit = _subsample(shape.V, c, m)
+        hit.setflags(write=False)
+        for old in list(kept)[: max(0, len(kept) - SAMPLES_KEPT + 1)]:
+            kept.pop(old, None)
+        kept[key] = hit
+    return hit  # type: ignore[no-any-return]
+
+
 def _subsample(V: np.ndarray, candidates: np.ndarray, m: int) -> np.ndarray:
     """``m`` of ``candidates`` spread over the surface (stratified along a Z-order curve)."""
     if m >= candidates.size:
@@ -425,7 +452,7 @@ def read_rows(
     """
     if max_vertices is None or max(query.size, n_data) <= max_vertices:
         return None
-    return _subsample(source.V, query, max_vertices)
+    return _sample(source, query, max_vertices)
 
 
 def refine_map(
@@ -590,7 +617,8 @@ def refine_map(
 
     out = T0.copy()
     # source vertices that are refined: referenced and matched
-    query = np.flatnonzero(source.referenced & (T0 >= 0))
+    refined = source.referenced & (T0 >= 0)
+    query = np.flatnonzero(refined)
     data = np.flatnonzero(target.referenced)  # never map to an unreferenced vertex
     if query.size == 0:
         return out
@@ -599,14 +627,16 @@ def refine_map(
         pts = np.asarray(points, dtype=np.int64).reshape(-1)
         if pts.size and (pts.min() < 0 or pts.max() >= n_s):
             raise InputError(f"`points` must be source vertex ids in [0, {n_s})")
-        final = np.intersect1d(query, pts)
+        # the sorted distinct points among query (np.intersect1d(query, pts)), in O(|pts|)
+        final = np.unique(pts)
+        final = final[refined[final]]
     sample, data_it = query, data
     rows = read_rows(source, query, data.size, max_vertices)
     subsampled = rows is not None
     if rows is not None:
         assert max_vertices is not None  # read_rows samples only below max_vertices
         sample = rows
-        data_it = _subsample(target.V, data, max_vertices)
+        data_it = _sample(target, data, max_vertices)
     w = mass[sample]
     T = T0[sample]
     # the rows the iterations push through C, gathered once (each reads a prefix)
