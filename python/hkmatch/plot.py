@@ -31,7 +31,7 @@ from typing import Any, Union
 import numpy as np
 
 from ._atomic import write_atomic
-from .laplacian import face_areas
+from .laplacian import face_normals, mass_matrix
 from .shape import InputError, Shape, as_shape
 
 __all__ = [
@@ -171,8 +171,7 @@ def _geometry(shape: Shape) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     if hit is not None and hit[0] is shape.V and hit[1] is shape.F:
         return hit[2], hit[3], hit[4]
     V, F = shape.V, shape.F
-    a = face_areas(V, F)
-    w = np.bincount(F.ravel(), weights=np.repeat(a / 3.0, 3), minlength=shape.n_vertices)
+    w = mass_matrix(V, F).diagonal()  # the lumped vertex areas
     mask = np.zeros(shape.n_vertices, dtype=bool)
     mask[F.ravel()] = True
     used = np.flatnonzero(mask)
@@ -271,7 +270,7 @@ def _view_rotation(az: float, el: float) -> np.ndarray:
 
 def _shade(P: np.ndarray, F: np.ndarray, colors: np.ndarray) -> np.ndarray:
     """Two-sided Lambert shading with smooth vertex normals, face normals turned to the eye."""
-    fn = np.cross(P[F[:, 1]] - P[F[:, 0]], P[F[:, 2]] - P[F[:, 0]])
+    fn = face_normals(P, F)
     fn *= np.where(fn[:, 2] < 0, -1.0, 1.0)[:, None]
     n = P.shape[0]
     acc = [np.bincount(F.ravel(), weights=np.repeat(fn[:, c], 3), minlength=n) for c in range(3)]
