@@ -50,6 +50,19 @@ def test_smoothing_is_the_implicit_heat_step():
     assert np.std(got) < 0.8 * np.std(H0)
 
 
+def test_smoothing_does_not_depend_on_the_vertex_order():
+    # the solve is factored in its own (reverse Cuthill-McKee) order: a shuffled copy of
+    # the mesh gets the same smoothed curvature at every vertex
+    V, F = bumpy_sphere([[1, 0, 0], [0, 1, 0], [0, 0, -1]], [0.4, -0.2, 0.3])
+    perm = np.random.default_rng(3).permutation(len(V))  # vertex i becomes perm[i]
+    V2 = np.empty_like(V)
+    V2[perm] = V
+    want = mean_curvature(Shape(V, F), 2e-3)
+    got = mean_curvature(Shape(V2, perm[F]), 2e-3)[perm]
+    assert np.max(np.abs(got - want)) < 1e-12 * np.max(np.abs(want))
+    assert np.std(want) > 0.05 * np.max(np.abs(want))  # not flat: the bumps are there
+
+
 def test_curvature_smoothing_falls_back_to_conjugate_gradients(monkeypatch):
     from hkmatch import _core
 

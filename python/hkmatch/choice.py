@@ -342,16 +342,24 @@ def _spd_solve(A: sp.spmatrix, b: np.ndarray, x0: np.ndarray) -> np.ndarray:
     The Rust core's sparse Cholesky (``_core.Cholesky``); conjugate gradients (Jacobi
     preconditioned, relative residual 1e-6, from ``x0``) when the factorisation fails.
     At 500k vertices the factor and solve took 1.6 s where conjugate gradients took
-    600 iterations and 9 s.
+    600 iterations and 9 s.  The unknowns are factored in reverse Cuthill–McKee order
+    (as :func:`hkmatch._eigen.fast_eigensolve` does), so a mesh stored in random order
+    costs what a local one does (the 500k pair's permuted target: 2.9 s -> 1.7 s).
     """
+    from scipy.sparse import csgraph
+
     from ._eigen import _cholesky
 
+    A = sp.csr_matrix(A)
+    order = csgraph.reverse_cuthill_mckee(A, symmetric_mode=True).astype(np.int64)
     try:
-        fac = _cholesky(A)
+        fac = _cholesky(A[order][:, order])
     except ValueError:
         x, _ = spla.cg(A, b, x0=x0, rtol=1e-6, maxiter=2000, M=sp.diags(1.0 / A.diagonal()))
         return np.asarray(x)
-    return fac.solve(np.array(b, dtype=np.float64)[:, None])[:, 0]  # a copy: solved in place
+    x = np.empty(A.shape[0])
+    x[order] = fac.solve(np.asarray(b, dtype=np.float64)[order][:, None])[:, 0]
+    return x
 
 
 def mean_curvature(shape: Shape, t: float = 0.0) -> np.ndarray:
