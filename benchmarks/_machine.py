@@ -1,11 +1,16 @@
-"""Shared helpers of the benchmark scripts: what machine the numbers come from, timed matches."""
+"""Shared helpers of the benchmark scripts: where the data is, what machine the numbers
+come from, timed matches."""
 
 from __future__ import annotations
 
+import os
 import platform
 import time
 import warnings
 from pathlib import Path
+
+#: the benchmark meshes: $HKMATCH_DATA, default ../shared/data beside the repository
+DATA = Path(os.environ.get("HKMATCH_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
 
 
 def cpu_model() -> str:

@@ -34,9 +34,8 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _machine import cpu_model  # noqa: E402
+from _machine import DATA, cpu_model  # noqa: E402
 
-DATA = Path(os.environ.get("HKMATCH_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
 ENGINES = {
     "w1": ["--workers", "1"],
     "w2": ["--workers", "2"],

@@ -14,7 +14,6 @@ the ShapeWarnings and the time.
 
 from __future__ import annotations
 
-import os
 import platform
 import sys
 import time
@@ -28,9 +27,7 @@ sys.path.insert(0, str(HERE))
 import defect_meshes as dm  # noqa: E402
 import hkmatch  # noqa: E402
 import numpy as np  # noqa: E402
-from _machine import cpu_model  # noqa: E402
-
-DATA = Path(os.environ.get("HKMATCH_DATA", HERE.parents[1] / "shared" / "data"))
+from _machine import DATA, cpu_model  # noqa: E402
 
 
 def permuted_copy(V: np.ndarray, F: np.ndarray, seed: int = 5):

@@ -12,14 +12,11 @@ from __future__ import annotations
 import os
 import statistics
 import time
-from pathlib import Path
 
 import hkmatch
 import numpy as np
-from _machine import cpu_model
+from _machine import DATA, cpu_model
 from hkmatch import evaluate as ev
-
-DATA = Path(os.environ.get("HKMATCH_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
 
 
 def median_seconds(fn, runs: int = 5) -> float:

@@ -34,7 +34,7 @@ from hkmatch.groundtruth import load_benchmark
 from hkmatch.shape import Shape
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _machine import cpu_model, timed_match  # noqa: E402
+from _machine import DATA, cpu_model, timed_match  # noqa: E402
 
 #: evaluated points per pair
 POINTS = 1024
@@ -65,10 +65,7 @@ def main() -> None:
         "--radius", type=float, default=0.03, help="hole radius in sqrt(area) (default 0.03)"
     )
     a = ap.parse_args()
-    data = Path(
-        os.environ.get("HKMATCH_DATA", Path(__file__).resolve().parents[2] / "shared" / "data")
-    )
-    b = load_benchmark(data / a.dataset)
+    b = load_benchmark(DATA / a.dataset)
     pairs = b.pairs[:: a.every][: a.limit]
     whole: dict[str, Shape] = {}
 

@@ -25,16 +25,11 @@ single-precision near-ties).
 from __future__ import annotations
 
 import argparse
-import os
 import statistics
 import time
-from pathlib import Path
 
 import numpy as np
-from _machine import cpu_model
-
-HERE = Path(__file__).resolve().parent
-DATA = Path(os.environ.get("HKMATCH_DATA", HERE.parents[1] / "shared" / "data"))
+from _machine import DATA, cpu_model
 
 
 def _median_ms(f, repeat: int) -> float:

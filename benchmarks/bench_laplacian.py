@@ -20,7 +20,6 @@ flips counted), flipped pairs, median seconds per pair (match only).
 from __future__ import annotations
 
 import argparse
-import os
 import platform
 import statistics
 import sys
@@ -34,13 +33,11 @@ sys.path.insert(0, str(HERE.parent / "tests"))
 
 import hkmatch  # noqa: E402
 import numpy as np  # noqa: E402
-from _machine import cpu_model  # noqa: E402
+from _machine import DATA, cpu_model  # noqa: E402
 from defect_meshes import flip_edges  # noqa: E402
 from hkmatch.evaluate import score  # noqa: E402
 from hkmatch.groundtruth import load_benchmark  # noqa: E402
 from scipy.spatial import cKDTree  # noqa: E402
-
-DATA = Path(os.environ.get("HKMATCH_DATA", HERE.parents[1] / "shared" / "data"))
 
 
 def degrade(V: np.ndarray, F: np.ndarray, seed: int) -> tuple[np.ndarray, np.ndarray]:

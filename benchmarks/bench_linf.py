@@ -23,11 +23,9 @@ import numpy as np
 import scipy
 import scipy.sparse as sp
 import scipy.sparse.linalg as sla
-from _machine import cpu_model
+from _machine import DATA, cpu_model
 from scipy.spatial import cKDTree
 
-REPO = Path(__file__).resolve().parent.parent
-DATA = Path(os.environ.get("HKMATCH_DATA", REPO.parent / "shared" / "data"))
 K_EIG = 100
 
 

@@ -19,16 +19,11 @@ cached runs and the issue's targets (3 s end to end, 1 s cached).
 from __future__ import annotations
 
 import argparse
-import os
 import statistics
 import tempfile
 import time
-from pathlib import Path
 
-from _machine import cpu_model
-
-HERE = Path(__file__).resolve().parent
-DATA = Path(os.environ.get("HKMATCH_DATA", HERE.parents[1] / "shared" / "data"))
+from _machine import DATA, cpu_model
 
 
 def main() -> None:

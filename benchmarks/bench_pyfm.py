@@ -33,7 +33,7 @@ from hkmatch.groundtruth import load_benchmark
 from hkmatch.shape import Shape
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _machine import cpu_model  # noqa: E402
+from _machine import DATA, cpu_model  # noqa: E402
 
 
 def main() -> None:
@@ -43,10 +43,7 @@ def main() -> None:
     ap.add_argument("--limit", type=int, help="only the first N pairs")
     ap.add_argument("--every", type=int, default=1, help="every K-th pair")
     a = ap.parse_args()
-    data = Path(
-        os.environ.get("HKMATCH_DATA", Path(__file__).resolve().parents[2] / "shared" / "data")
-    )
-    b = load_benchmark(data / a.dataset)
+    b = load_benchmark(DATA / a.dataset)
     pairs = b.pairs[: a.limit][:: a.every]
     shapes: dict[str, Shape] = {}
     with tempfile.TemporaryDirectory() as tmp:

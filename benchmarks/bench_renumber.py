@@ -14,7 +14,7 @@ samples, in units of sqrt(area); flips counted). Prints a Markdown table: both
 errors, the fraction of source vertices whose image differs, whether the chosen
 landmarks are the same, and the orientation scores; then how many pairs are within
 0.02 of each other (the subdivision benchmark's bar). Spectra of the meshes as given
-are cached in $HKMATCH_CACHE when it is set (a permuted mesh has its own key).
+are cached in $HKMATCH_CACHE when it is set (a renumbered mesh has its own key).
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ from hkmatch.groundtruth import load_benchmark
 from hkmatch.shape import Shape
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _machine import cpu_model, timed_match  # noqa: E402
+from _machine import DATA, cpu_model, timed_match  # noqa: E402
 
 #: a pair and its renumbered copy within this much mean error
 BAR = 0.02
@@ -58,12 +58,8 @@ def main() -> None:
     a = ap.parse_args()
     if a.every < 1:
         ap.error("--every must be at least 1")
-    data = Path(
-        os.environ.get("HKMATCH_DATA", Path(__file__).resolve().parents[2] / "shared" / "data")
-    )
-    b = load_benchmark(data / a.dataset)
+    b = load_benchmark(DATA / a.dataset)
     pairs = [tuple(p.split(":", 1)) for p in a.pair] or b.pairs[:: a.every][: a.limit]
-    cache = os.environ.get("HKMATCH_CACHE")
 
     print(f"# {a.dataset}: meshes as given vs every vertex renumbered (seed {a.seed})")
     print(f"\n{os.cpu_count()} cores, {cpu_model()}, hkmatch {hkmatch.__version__}")
@@ -75,8 +71,8 @@ def main() -> None:
     for r, (si, ti) in enumerate(pairs):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            S = Shape.load(b.mesh_path(si), cache_dir=cache)
-            T = Shape.load(b.mesh_path(ti), cache_dir=cache)
+            S = Shape.load(b.mesh_path(si))
+            T = Shape.load(b.mesh_path(ti))
         S2, ps = renumbered(S, seed=1000 * a.seed + 2 * r)
         T2, pt = renumbered(T, seed=1000 * a.seed + 2 * r + 1)
         gt = b.ground_truth(si, ti, n_source=S.n_vertices, n_target=T.n_vertices)

@@ -43,11 +43,9 @@ from pathlib import Path
 
 import numpy as np
 import scipy
-from _machine import cpu_model
+from _machine import DATA, cpu_model
 from scipy.spatial import cKDTree
 
-REPO = Path(__file__).resolve().parent.parent
-DATA = Path(os.environ.get("HKMATCH_DATA", REPO.parent / "shared" / "data"))
 CACHE = Path("/tmp/hkmatch_bench_cache")
 K_EIG = 100
 N_TIMES = 16

@@ -32,7 +32,7 @@ from hkmatch.groundtruth import load_benchmark
 from hkmatch.shape import Shape
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _machine import cpu_model, timed_match  # noqa: E402
+from _machine import DATA, cpu_model, timed_match  # noqa: E402
 
 #: the issue's bar: a pair and its subdivision within this much mean error
 BAR = 0.02
@@ -61,10 +61,7 @@ def main() -> None:
         "--pair", action="append", default=[], metavar="SRC:TGT", help="these pairs instead"
     )
     a = ap.parse_args()
-    data = Path(
-        os.environ.get("HKMATCH_DATA", Path(__file__).resolve().parents[2] / "shared" / "data")
-    )
-    b = load_benchmark(data / a.dataset)
+    b = load_benchmark(DATA / a.dataset)
     pairs = [tuple(p.split(":", 1)) for p in a.pair] or b.pairs[:: a.every][: a.limit]
     coarse: dict[str, Shape] = {}
     fine: dict[str, Shape] = {}
