@@ -189,6 +189,19 @@ def _cholesky(A: sp.spmatrix, threads: int | None = None) -> _Factor:
     return _Factor(A, threads)
 
 
+def _local_order(A: sp.spmatrix) -> tuple[np.ndarray, sp.csr_matrix]:
+    """Reverse Cuthill–McKee order of symmetric ``A`` and ``A`` permuted to it (CSR).
+
+    Neighbours of the mesh near each other in memory: a factor, its solves and the
+    sparse products read nearby rows whatever order the mesh's vertices came in.
+    """
+    from scipy.sparse import csgraph
+
+    A = sp.csr_matrix(A, dtype=np.float64)
+    order = csgraph.reverse_cuthill_mckee(A, symmetric_mode=True).astype(np.int64)
+    return order, sp.csr_matrix(A[order][:, order])
+
+
 def _prolongator(L: sp.csr_matrix, mass: np.ndarray) -> sp.csr_matrix:
     """Smoothed-aggregation prolongator ``(I − ω D⁻¹ L) P_agg`` (n × m), D = the row masses."""
     from pyamg.aggregation import standard_aggregation  # type: ignore[import-untyped,unused-ignore]
@@ -492,15 +505,11 @@ def fast_eigensolve(
     blocks row by row through the graph: on a randomly numbered 500k-vertex mesh
     the solve took 38.0 s in the given order and 25.3 s after it (0.24 s).
     """
-    from scipy.sparse import csgraph
-
     t_start = time.perf_counter()
     tol = _TOL if tol is None else tol
     max_steps = _MAX_STEPS if max_steps is None else max_steps
     coarse_min = _COARSE_MIN if coarse_min is None else coarse_min
-    L = sp.csr_matrix(L, dtype=np.float64)
-    order = csgraph.reverse_cuthill_mckee(L, symmetric_mode=True).astype(np.int64)
-    L = sp.csr_matrix(L[order][:, order])
+    order, L = _local_order(L)
     mass = np.asarray(mass, dtype=np.float64)[order]
 
     def result(evals: np.ndarray, X: np.ndarray, est: float, steps: int) -> FastSpectrum:

@@ -346,14 +346,11 @@ def _spd_solve(A: sp.spmatrix, b: np.ndarray, x0: np.ndarray) -> np.ndarray:
     (as :func:`hkmatch._eigen.fast_eigensolve` does), so a mesh stored in random order
     costs what a local one does (the 500k pair's permuted target: 2.9 s -> 1.7 s).
     """
-    from scipy.sparse import csgraph
+    from ._eigen import _cholesky, _local_order
 
-    from ._eigen import _cholesky
-
-    A = sp.csr_matrix(A)
-    order = csgraph.reverse_cuthill_mckee(A, symmetric_mode=True).astype(np.int64)
+    order, A_local = _local_order(A)
     try:
-        fac = _cholesky(A[order][:, order])
+        fac = _cholesky(A_local)
     except ValueError:
         x, _ = spla.cg(A, b, x0=x0, rtol=1e-6, maxiter=2000, M=sp.diags(1.0 / A.diagonal()))
         return np.asarray(x)
