@@ -170,8 +170,10 @@ def test_pointwise_descent_matches_the_exhaustive_search(
 def test_wave_kernel_signature_against_its_formula(small_sphere):
     """WKS(x, e) = Σ_j φ_j(x)² g_e(λ_j) / Σ_j g_e(λ_j), evaluated one energy at a time."""
     spec = small_sphere.spectrum(40)
+    before = spec.evecs.copy()
     W = fmap.wave_kernel_signature(spec)
     assert W.shape == (small_sphere.n_vertices, fmap.WKS_ENERGIES // fmap.WKS_EVERY)
+    np.testing.assert_array_equal(spec.evecs, before)  # squared in a copy, not in place
     lam, phi = spec.evals[1:], spec.evecs[:, 1:]  # λ_0 = 0 is left out
     grid = np.linspace(np.log(lam[0]), np.log(lam[-1]), fmap.WKS_ENERGIES)
     sigma = fmap.WKS_SIGMA * (grid[1] - grid[0])

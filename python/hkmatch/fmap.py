@@ -200,7 +200,11 @@ def wave_kernel_signature(spectrum: Spectrum) -> np.ndarray:
     sigma = WKS_SIGMA * (e[1] - e[0]) if ll.max() > ll.min() else 1.0
     e = e[::WKS_EVERY]  # the kept energies (σ stays that of the full grid)
     g = np.exp(-((e[:, None] - ll[None, :]) ** 2) / (2.0 * sigma**2))  # (E', k')
-    return (spectrum.evecs[:, pos] ** 2) @ (g / g.sum(axis=1, keepdims=True)).T
+    # squared in the copy the mask makes: one (n, k') temporary, not two (400 MB each
+    # at 500k vertices); the same values into the same product, so the same bits
+    sq = spectrum.evecs[:, pos]
+    np.square(sq, out=sq)
+    return sq @ (g / g.sum(axis=1, keepdims=True)).T
 
 
 def fit(
