@@ -1,5 +1,5 @@
 """Shared helpers of the benchmark scripts: where the data is, what machine the numbers
-come from, timed matches."""
+come from, timed matches, the closing line of a before/after table."""
 
 from __future__ import annotations
 
@@ -34,3 +34,23 @@ def timed_match(source, target):
         warnings.simplefilter("ignore")
         m = hkmatch.match(source, target)
     return m, time.perf_counter() - t0
+
+
+#: two maps of one pair (as given and changed: subdivided, renumbered) agree when their
+#: mean errors are within this (issue 6's bar)
+BAR = 0.02
+
+
+def agreement_line(rows: list, label: str, digits: int) -> str:
+    """The closing line of a before/after table from its ``(error, error', flipped,
+    flipped')`` rows: both means (``digits`` decimals, the second marked ``label``), the
+    flips, and how many pairs agree within :data:`BAR`."""
+    import numpy as np
+
+    r = np.array(rows, dtype=float)
+    within = int(np.sum(np.abs(r[:, 1] - r[:, 0]) <= BAR))
+    return (
+        f"\n{len(r)} pairs: mean {r[:, 0].mean():.{digits}f} → {r[:, 1].mean():.{digits}f} "
+        f"({label}); flips {int(r[:, 2].sum())} → {int(r[:, 3].sum())}; within {BAR} of "
+        f"each other: {within}/{len(r)}"
+    )

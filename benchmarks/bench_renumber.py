@@ -32,10 +32,7 @@ from hkmatch.groundtruth import load_benchmark
 from hkmatch.shape import Shape
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _machine import DATA, cpu_model, timed_match  # noqa: E402
-
-#: a pair and its renumbered copy within this much mean error
-BAR = 0.02
+from _machine import DATA, agreement_line, cpu_model, timed_match  # noqa: E402
 
 
 def renumbered(shape: Shape, seed: int) -> tuple[Shape, np.ndarray]:
@@ -95,13 +92,7 @@ def main() -> None:
             f"{'same' if same_lm else 'other'} | {m1.orientation:+.2f} / {m2.orientation:+.2f} |",
             flush=True,
         )
-    res = np.array(rows, dtype=float)
-    within = int(np.sum(np.abs(res[:, 1] - res[:, 0]) <= BAR))
-    print(
-        f"\n{len(res)} pairs: mean {res[:, 0].mean():.4f} → {res[:, 1].mean():.4f} "
-        f"(renumbered); flips {int(res[:, 2].sum())} → {int(res[:, 3].sum())}; within {BAR} "
-        f"of each other: {within}/{len(res)}"
-    )
+    print(agreement_line(rows, "renumbered", 4))
 
 
 if __name__ == "__main__":

@@ -32,10 +32,7 @@ from hkmatch.groundtruth import load_benchmark
 from hkmatch.shape import Shape
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _machine import DATA, cpu_model, timed_match  # noqa: E402
-
-#: the issue's bar: a pair and its subdivision within this much mean error
-BAR = 0.02
+from _machine import DATA, agreement_line, cpu_model, timed_match  # noqa: E402
 
 
 def subdivided(shape: Shape, shuffle: bool, seed: int) -> Shape:
@@ -96,13 +93,7 @@ def main() -> None:
             f"{'yes' if f4 else ''} | {e4 - e1:+.3f} | {t1:.1f} | {t4:.1f} |",
             flush=True,
         )
-    r = np.array(rows, dtype=float)
-    within = int(np.sum(np.abs(r[:, 1] - r[:, 0]) <= BAR))
-    print(
-        f"\n{len(r)} pairs: mean {r[:, 0].mean():.3f} → {r[:, 1].mean():.3f} (4x); "
-        f"flips {int(r[:, 2].sum())} → {int(r[:, 3].sum())}; within {BAR} of each other: "
-        f"{within}/{len(r)}"
-    )
+    print(agreement_line(rows, "4x", 3))
 
 
 if __name__ == "__main__":
