@@ -288,7 +288,8 @@ def test_subsampled_iterations_polish_their_images_on_the_whole_surface(
 
     monkeypatch.setattr(refine, "_descend", spy)
     k, k0, step, mv = K_FIGURE, 10, 8, 600
-    out = refine_map(figure_source, figure_target, noisy, k=k, k0=k0, step=step, max_vertices=mv)
+    kw = dict(k=k, k0=k0, step=step, max_vertices=mv, local=False)  # every iteration searches
+    out = refine_map(figure_source, figure_target, noisy, **kw)
     n_it = len(range(k0, k, step))  # iterations before the last
     assert len(calls) == 2 * n_it + 1  # forward and back in each, then the last step
     sample_t = refine._subsample(figure_target.V, np.arange(figure_target.n_vertices), mv)
@@ -310,7 +311,6 @@ def test_subsampled_iterations_polish_their_images_on_the_whole_surface(
     assert moved > 0  # the whole surface has closer vertices than the samples
     # without the polish (the pool's coarse refinements) only the last step descends
     calls.clear()
-    kw = dict(k=k, k0=k0, step=step, max_vertices=mv)
     plain = refine_map(figure_source, figure_target, noisy, polish=False, **kw)
     assert len(calls) == 1 and not np.array_equal(plain, out)
     # and the refined map is as good as the one refined on every vertex (measured 0.018 / 0.022)
@@ -321,6 +321,63 @@ def test_subsampled_iterations_polish_their_images_on_the_whole_surface(
         _mean_error(figure_target, out, truth, pts)
         < _mean_error(figure_target, full, truth, pts) + 0.002
     )
+
+
+def test_local_iterations_descend_from_the_previous_images(
+    figure_pair, figure_source, figure_target, monkeypatch
+):
+    """From LOCAL_FROM of k on, two of every EXACT_EVERY polished iterations start each
+    descent from the images the previous iteration found instead of searching among
+    the samples; the map is as good as the one searched in every iteration (the oracle)."""
+    noisy = _noisy(figure_target, figure_pair.truth, steps=6)
+    k, k0, step, mv = K_FIGURE, 10, 2, 600
+    kw = dict(k=k, k0=k0, step=step, max_vertices=mv)
+    searched = refine_map(figure_source, figure_target, noisy, local=False, **kw)
+    calls = []
+    real = refine._descend
+
+    def spy(query, data, nbr, start):
+        got = real(query, data, nbr, start)
+        calls.append((nbr is refine._neighbours(figure_target), query.shape[1], start, got))
+        return got
+
+    monkeypatch.setattr(refine, "_descend", spy)
+    searches = []
+    real_nearest = refine._Rows.nearest
+
+    def count(self, query, ki):
+        searches.append(ki)
+        return real_nearest(self, query, ki)
+
+    monkeypatch.setattr(refine._Rows, "nearest", count)
+    out = refine_map(figure_source, figure_target, noisy, **kw)
+    sizes = list(range(k0, k, step))
+    first = next(i for i, ki in enumerate(sizes) if ki >= refine.LOCAL_FROM * k)
+    near = [i > first and (i - first) % refine.EXACT_EVERY != 0 for i in range(len(sizes))]
+    assert sum(near) > len(sizes) // 3  # the test exercises the local iterations
+    # one search per direction and exact iteration (and the last step's samples)
+    assert sorted(searches) == sorted([ki for ki, n in zip(sizes, near) if not n] * 2 + [k])
+    sample_t = refine._subsample(figure_target.V, np.arange(figure_target.n_vertices), mv)
+    fwd = [c for c in calls[:-1] if c[0]]
+    assert [c[1] for c in fwd] == sizes
+    for i, (_, _, start, _) in enumerate(fwd):
+        if near[i]:  # from the previous iteration's (polished) images
+            np.testing.assert_array_equal(start, fwd[i - 1][3])
+        else:  # from the exact search among the target's samples
+            assert np.isin(start, sample_t).all()
+    assert not np.array_equal(out, searched)
+    truth = figure_pair.truth
+    pts = hkmatch.evaluate.farthest_point_sampling(figure_source, 256)
+    err = _mean_error(figure_target, out, truth, pts)
+    assert err < _mean_error(figure_target, searched, truth, pts) + 0.002
+    assert err < 0.5 * _mean_error(figure_target, noisy, truth, pts)
+    # without the polish, or on every vertex, there is no descent to start from
+    for extra in (dict(polish=False), dict(max_vertices=None)):
+        args = {**kw, **extra}
+        np.testing.assert_array_equal(
+            refine_map(figure_source, figure_target, noisy, **args),
+            refine_map(figure_source, figure_target, noisy, local=False, **args),
+        )
 
 
 def _random_term(sign: int, d: int = 3, k: int = 6, seed: int = 0) -> refine.OrientationTerm:

@@ -32,7 +32,13 @@ reads images at full resolution: SCAPE every 10th pair, same initial maps, 0.024
 maps changed the choice of two SCAPE pairs, mesh021 -> mesh045 to a flip).
 The searches of the iterations are exact and pruned: from ``GROUPED_FROM`` points
 on, the points are grouped once per shape and a query skips every group whose
-centroid and radius rule it out (:class:`_Rows`).
+centroid and radius rule it out (:class:`_Rows`).  On the upper part of the spectrum
+(from ``LOCAL_FROM`` of ``k`` on) two of every ``EXACT_EVERY`` polished iterations
+skip that search: each image descends from the one the previous iteration found
+(``local``).  There a step of ``kᵢ`` moves most images by an edge or two, and the
+exact search of every third iteration lets a part that moved further catch up
+(with no exact search at all, a hand of SCAPE mesh028 -> mesh018 stayed where an
+early iteration put it, 0.026 -> 0.054).
 
 Measured (SCAPE, 12 pairs, 12.5k vertices, k = 100, defaults k0 = 20, step = 4, one
 BLAS thread on a busy 2-core machine): mean error 0.127 -> 0.081 with every vertex in
@@ -94,6 +100,11 @@ GROUP_ROWS = 16
 #: :func:`_nearest` (measured on SCAPE maps: 2.4-3.3x faster at 5000 rows and
 #: k = 20-100, even at 2000, slower at 1000).
 GROUPED_FROM = 2000
+#: fraction of the last ``k`` from which polished ZoomOut iterations find most images
+#: by descent from the previous iteration's (``refine_map(local=True)``) ...
+LOCAL_FROM = 0.5
+#: ... and every this many of them (the first, the fourth, ...) searches exactly
+EXACT_EVERY = 3
 
 
 #: weight of the orientation term of the refinement (relative to ``‖C' − C‖²``, the
@@ -395,9 +406,15 @@ def _mapped(
     phi_b: np.ndarray,
     nbr_b: np.ndarray | None,
     ki: int,
+    start: np.ndarray | None = None,
 ) -> np.ndarray:
-    """The images of ``rows`` under ``C`` among ``rows_b``, polished on ``nbr_b``."""
+    """The images of ``rows`` under ``C`` among ``rows_b``, polished on ``nbr_b``.
+
+    With ``start`` (and ``nbr_b``): the descent from these images alone, no search.
+    """
     q = rows[:, :ki] @ C
+    if start is not None and nbr_b is not None:
+        return _descend(q, phi_b, nbr_b, start)
     images = rows_b.nearest(q, ki)
     if nbr_b is not None:  # from the samples' nearest onto the whole surface
         images = _descend(q, phi_b, nbr_b, images)
@@ -471,6 +488,7 @@ def refine_map(
     trusted: Any = None,
     polish: bool = True,
     orientation: OrientationTerm | None = None,
+    local: bool = True,
 ) -> np.ndarray:
     """Refine a vertex map between near-isometric shapes with ZoomOut.
 
@@ -529,6 +547,12 @@ def refine_map(
         Orientation-aware refinement: every iteration at ``kᵢ ≤ orientation.k`` (but the
         last) pulls its functional map towards the maps that commute with the
         descriptors' orientation operators (see the module docs).  Default: plain.
+    local : bool
+        With ``polish``: from ``kᵢ ≥ LOCAL_FROM · k`` on, two of every
+        :data:`EXACT_EVERY` iterations find each image by descent on the whole edge
+        graph from the image the previous iteration found, without the exact search
+        among the samples (default; see the module docs).  False: every iteration
+        searches (the oracle of the tests).
 
     Returns
     -------
@@ -656,6 +680,10 @@ def refine_map(
     polished = subsampled and polish
     nbr_s = _neighbours(source) if polished else None
     nbr_t = _neighbours(target) if polished else None
+    # the first iteration that may descend from the previous images instead of searching
+    first_local = len(sizes)
+    if polished and local:
+        first_local = next((i for i, ki in enumerate(sizes) if ki >= LOCAL_FROM * k), first_local)
 
     every_back = np.ones(data_it.size, dtype=bool)  # the map back lands on samples only
     # the iterations alternate small products with the core's searches: one BLAS
@@ -704,12 +732,18 @@ def refine_map(
             if orientation is not None and not last and ki <= orientation.k:
                 C = orientation.apply(C)
             if not last:
-                go_fwd = functools.partial(_mapped, rows_s, C, fwd, phi_t, nbr_t, ki)
+                # the first local iteration and every EXACT_EVERY-th after it search
+                near = it > first_local and (it - first_local) % EXACT_EVERY != 0
+                go_fwd = functools.partial(
+                    _mapped, rows_s, C, fwd, phi_t, nbr_t, ki, T if near else None
+                )
                 if bwd is None:
                     T = go_fwd()
                 else:
+                    back = T_back if near else None
                     T, T_back = _threads.both(
-                        go_fwd, functools.partial(_mapped, rows_t, C.T, bwd, phi_s, nbr_s, ki)
+                        go_fwd,
+                        functools.partial(_mapped, rows_t, C.T, bwd, phi_s, nbr_s, ki, back),
                     )
             elif not subsampled:
                 out[final] = fwd.nearest(phi_s[final, :ki] @ C, ki)  # data_it is data
