@@ -264,6 +264,8 @@ pub fn l2_descend_strided(
     if let Some(&bad) = start.iter().find(|&&j| j < 0 || j as usize >= m) {
         return Err(invalid("start", format!("holds id {bad}, outside 0..{m}")));
     }
+    // the grouped search's vectorised distances (one fixed order per CPU)
+    let kern = crate::l2_grouped::Kernel::detect();
     crate::pool::run_in_pool(threads, || {
         let mut out = start.to_vec();
         out.par_iter_mut().enumerate().for_each(|(i, cur)| {
@@ -271,7 +273,7 @@ pub fn l2_descend_strided(
             let mut at = *cur as usize;
             // the distance where the descent is (carried over from the step that
             // moved it there: the same function, so the same value)
-            let mut here = sq_dist(q, &data[at * stride..at * stride + d]);
+            let mut here = kern.dist(q, &data[at * stride..at * stride + d]);
             for _ in 0..MAX_STEPS {
                 let row = &nbr[at * width..(at + 1) * width];
                 let (mut best, mut bd) = (at, here);
@@ -280,7 +282,7 @@ pub fn l2_descend_strided(
                     if j == at {
                         continue; // the row's own entry and its padding
                     }
-                    let dd = sq_dist(q, &data[j * stride..j * stride + d]);
+                    let dd = kern.dist(q, &data[j * stride..j * stride + d]);
                     if dd < bd {
                         bd = dd;
                         best = j;

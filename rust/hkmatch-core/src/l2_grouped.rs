@@ -72,7 +72,7 @@ fn sq_dist(a: &[f64], b: &[f64]) -> f64 {
 /// 4-lane sums) or the portable sums. Each computes one fixed order, so within a run
 /// every path gives the same value for the same pair of rows.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
-enum Kernel {
+pub(crate) enum Kernel {
     Portable,
     #[cfg(target_arch = "x86_64")]
     Avx512,
@@ -82,7 +82,7 @@ enum Kernel {
 
 impl Kernel {
     /// The widest kernel the CPU runs (the fused search's feature checks).
-    fn detect() -> Self {
+    pub(crate) fn detect() -> Self {
         #[cfg(target_arch = "x86_64")]
         match crate::l2_fused::detect() {
             Some(Isa::Avx512) => return Kernel::Avx512,
@@ -94,7 +94,7 @@ impl Kernel {
 
     /// Squared Euclidean distance of two rows of equal length.
     #[inline]
-    fn dist(self, a: &[f64], b: &[f64]) -> f64 {
+    pub(crate) fn dist(self, a: &[f64], b: &[f64]) -> f64 {
         match self {
             Kernel::Portable => sq_dist(a, b),
             // SAFETY: `Avx512` is chosen only when the CPU reports the feature.
