@@ -12,8 +12,14 @@ The issue's 12.5k-vertex pair (SCAPE mesh000 -> mesh037, read in place from
 Printed: the median of each, its ratio to the baseline, the stage medians of the
 cached runs and the issue's targets (3 s end to end, 1 s cached).
 
+``--ab-local``: then the refinement's local iterations (``refine_map(local=True)``, the
+default) against every iteration searching (``refine.LOCAL_FROM`` out of reach, the
+oracle), alternated ``--repeat`` times on the same two cached shapes, with the
+medians of the refinement stage and of the pair and their ratios.
+
     python benchmarks/bench_pair.py [--data $HKMATCH_DATA/scape] [--source mesh000]
                                     [--target mesh037] [--repeat 3] [--threads N]
+                                    [--ab-local]
 """
 
 from __future__ import annotations
@@ -33,6 +39,7 @@ def main() -> None:
     ap.add_argument("--target", default="mesh037")
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--ab-local", action="store_true", help="A/B of the local iterations")
     args = ap.parse_args()
 
     import hkmatch
@@ -58,6 +65,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as cache:
         run(cache)  # fills the cache
         cached = [run(cache) for _ in range(args.repeat)]
+        ab = _ab_local(paths, cache, args.repeat, args.threads) if args.ab_local else None
     med_e2e = statistics.median(e2e)
     med_cached = statistics.median(c[0] for c in cached)
     n = first.n_vertices
@@ -78,6 +86,40 @@ def main() -> None:
             f"{k} {statistics.median(c[1].get(k, 0.0) for c in cached):.2f}" for k in stages
         )
     )
+    if ab is not None:
+        (r_s, t_s), (r_l, t_l) = ab
+        print(
+            f"local iterations, {args.repeat} alternated runs on the same cached shapes: "
+            f"refinement {r_s:.2f} -> {r_l:.2f} s ({r_l / r_s:.2f}x), "
+            f"pair {t_s:.2f} -> {t_l:.2f} s ({t_l / t_s:.2f}x) "
+            "(every iteration searching -> default)"
+        )
+
+
+def _ab_local(
+    paths: list, cache: str, repeat: int, threads: int | None
+) -> tuple[tuple[float, float], tuple[float, float]]:
+    """Medians (refinement, pair) with every iteration searching, then with the default."""
+    import hkmatch
+    from hkmatch import refine
+
+    s, t = (hkmatch.Shape.load(p, cache_dir=cache) for p in paths)
+    hkmatch.match(s, t, threads=threads)  # the shape-only parts, as in a batch
+    default = refine.LOCAL_FROM
+    runs: dict[bool, list[tuple[float, float]]] = {False: [], True: []}
+    try:
+        for _ in range(repeat):
+            for local in (False, True):
+                refine.LOCAL_FROM = default if local else float("inf")
+                tm = hkmatch.match(s, t, threads=threads).timings
+                runs[local].append((tm["refinement"], tm["total"]))
+    finally:
+        refine.LOCAL_FROM = default
+
+    def med(rows: list[tuple[float, float]]) -> tuple[float, float]:
+        return statistics.median(r[0] for r in rows), statistics.median(r[1] for r in rows)
+
+    return med(runs[False]), med(runs[True])
 
 
 if __name__ == "__main__":
