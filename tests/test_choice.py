@@ -552,3 +552,68 @@ def test_farthest_point_sampling_matches_its_oracle():
         np.testing.assert_array_equal(got, oracle(pts, n, start))
     got = _fps(cloud, 50)
     assert len(np.unique(got)) == 50 and got[0] == 0
+
+
+def test_coarse_images_repeat_the_judged_coarse_map(figure_pair, figure_source, figure_target):
+    """:func:`hkmatch.choice.coarse_images` reads a candidate's coarse map on more vertices
+    from its last step, as made (plain, from trusted cells, or with the orientation
+    term): the images the pool read stay, and every other vertex gets what refining
+    it with them would have given (the oracle: the refinement run again on all)."""
+    from hkmatch.choice import Candidate, _coarse, _coarse_run, coarse_images, orientation_term
+
+    src, tgt, truth = figure_source, figure_target, figure_pair.truth
+    initial, pb, orient, curv, need, err, plain = _folded_pool(src, tgt, truth)
+    # the pool read a third of the points (on a larger shape: the two tests' points)
+    part = need[::3]
+    rest = np.setdiff1d(need, part)
+    trusted = orient.oriented(plain, 1)
+    assert not trusted.all()
+    term = orientation_term(pb, 1)
+    maps = []
+    for how in ({}, {"trusted": trusted}, {"orientation": term}):
+        ref, last = _coarse_run(pb, initial, part, **how)
+        c = Candidate(0, np.eye(2), ref)
+        c.last = last
+        got = coarse_images(pb, c, need)
+        np.testing.assert_array_equal(got[part], ref[part])
+        np.testing.assert_array_equal(got[need], _coarse(pb, initial, need, **how)[need])
+        # the other points were refined too (``ref`` kept their initial images)
+        assert np.mean(got[rest] != ref[rest]) > 0.2
+        maps.append(got)
+    np.testing.assert_array_equal(maps[0][need], plain[need])
+    assert err(maps[0]) < 0.03
+    assert not np.array_equal(maps[1][need], plain[need])
+    assert not np.array_equal(maps[2][need], plain[need])
+    with pytest.raises(ValueError, match="no coarse refinement"):
+        coarse_images(pb, Candidate(1, np.eye(2), plain), need)
+
+
+def test_the_final_refinement_starts_from_the_winners_coarse_map(
+    figure_source, figure_target, monkeypatch
+):
+    """Step 8 refines the map the choice judged: the winner's coarse map (with its
+    images on the final refinement's rows), not a fresh map of its functional map."""
+    import hkmatch.choice as ch
+    from hkmatch import matching
+
+    chosen, starts = [], []
+    real_choose, real_refine = ch.choose, matching.refine_map
+
+    def spy_choose(pb, *args, **kwargs):
+        got = real_choose(pb, *args, **kwargs)
+        chosen.append((pb, got, args[3]))
+        return got
+
+    def spy_refine(source, target, initial, **kwargs):
+        starts.append(np.array(initial))
+        return real_refine(source, target, initial, **kwargs)
+
+    monkeypatch.setattr(matching, "choose", spy_choose)
+    monkeypatch.setattr(matching, "refine_map", spy_refine)
+    hkmatch.match(figure_source, figure_target)
+    (pb, got, orient), start = chosen[0], starts[0]
+    best = got.best
+    np.testing.assert_array_equal(start[orient.query], best.refined[orient.query])
+    # every row it reads (all of a small shape) is the winner's coarse map, refined
+    np.testing.assert_array_equal(start, ch.coarse_images(pb, best, pb.s_ids))
+    assert np.mean(start[pb.s_ids] != ch.pointwise(pb, best.fmap)[pb.s_ids]) > 0.05

@@ -58,7 +58,7 @@ from scipy.spatial import cKDTree
 
 from . import _threads, fmap
 from .propagation import Problem, pointwise
-from .refine import OrientationTerm, _sample, read_rows, refine_map
+from .refine import LastStep, OrientationTerm, _refine, _sample, read_rows
 from .shape import Shape, Spectrum, outward_normals
 
 __all__ = [
@@ -67,6 +67,7 @@ __all__ = [
     "CurvatureTest",
     "OrientationTest",
     "choose",
+    "coarse_images",
     "evaluate_pool",
     "geodesic_distortion",
     "mean_curvature",
@@ -435,6 +436,9 @@ class Candidate:
         #: the orientation term its coarse map was refined with (:func:`_reorient`; the
         #: final refinement then carries it too), else None
         self.term: OrientationTerm | None = None
+        #: the last step of the refinement that made ``refined``: its images of more
+        #: vertices (:func:`coarse_images`)
+        self.last: LastStep | None = None
 
     @property
     def from_landmarks(self) -> bool:
@@ -478,8 +482,9 @@ def evaluate_pool(
     out, initials = [], []
     for r, C in fits:
         initials.append(pointwise(pb, C, rows))
-        ref = _coarse(pb, initials[-1], need)
+        ref, last = _coarse_run(pb, initials[-1], need)
         c = Candidate(r, C, ref)
+        c.last = last
         c.orientation = c.first_orientation = orient.score(ref[orient.query])
         c.curvature_error = curv.score(ref)
         out.append(c)
@@ -505,7 +510,14 @@ def _coarse(pb: Problem, initial: np.ndarray, need: np.ndarray, **kwargs: object
 
     On ``POOL_REFINE_VERTICES`` samples, images of ``need`` only, unpolished.
     """
-    return refine_map(
+    return _coarse_run(pb, initial, need, **kwargs)[0]
+
+
+def _coarse_run(
+    pb: Problem, initial: np.ndarray, need: np.ndarray, **kwargs: object
+) -> tuple[np.ndarray, LastStep | None]:
+    """:func:`_coarse` and its last step (:class:`hkmatch.refine.LastStep`)."""
+    return _refine(
         pb.src,
         pb.tgt,
         initial,
@@ -516,6 +528,25 @@ def _coarse(pb: Problem, initial: np.ndarray, need: np.ndarray, **kwargs: object
         orthogonal_last=False,
         **kwargs,  # type: ignore[arg-type]
     )
+
+
+def coarse_images(pb: Problem, c: Candidate, points: np.ndarray) -> np.ndarray:
+    """``c``'s coarse map as the choice judged it, with refined images on ``points`` too.
+
+    The last step of the candidate's coarse refinement (plain, from its trusted cells
+    after a repair, or with its orientation term after a reorientation) maps each
+    vertex on its own, from the same functional map and samples: the images the
+    tests read stay as they were, and ``points`` get the ones that refinement would
+    have given them.  :func:`hkmatch.match`'s final refinement starts from this map.
+    """
+    if c.last is None:
+        raise ValueError("the candidate has no coarse refinement (it was not made by the pool)")
+    out = c.refined.copy()
+    pts = np.unique(np.asarray(points, dtype=np.int64))
+    pts = pts[pb.src.referenced[pts]]
+    if pts.size:
+        out[pts] = c.last.images(pts)
+    return out
 
 
 def _repair(
@@ -543,8 +574,8 @@ def _repair(
     trusted = orient.oriented(c.refined, sign)
     if trusted.all():
         return False
-    ref = _coarse(pb, initial, need, trusted=trusted)
-    return _adopt(c, ref, orient, curv, sign, trusted=trusted, term=c.term, gated=False)
+    ref, last = _coarse_run(pb, initial, need, trusted=trusted)
+    return _adopt(c, ref, last, orient, curv, sign, trusted=trusted, term=c.term, gated=False)
 
 
 def _reorient(
@@ -570,13 +601,14 @@ def _reorient(
     0.042 -> 0.165); a part that was turned over carries the curvature better once
     turned back (mesh021 -> mesh045 at 50k: 0.391 -> 0.380).
     """
-    ref = _coarse(pb, initial, need, orientation=term)
-    return _adopt(c, ref, orient, curv, term.sign, trusted=None, term=term, gated=True)
+    ref, last = _coarse_run(pb, initial, need, orientation=term)
+    return _adopt(c, ref, last, orient, curv, term.sign, trusted=None, term=term, gated=True)
 
 
 def _adopt(
     c: Candidate,
     ref: np.ndarray,
+    last: LastStep | None,
     orient: OrientationTest,
     curv: CurvatureTest,
     sign: int,
@@ -589,7 +621,8 @@ def _adopt(
 
     ``gated``: and only if its curvature error is no worse.  The candidate then takes
     the map, its scores, the cells it was fitted on (``trusted``) and the orientation
-    term it was refined with (``term``); the result says whether it did.
+    term it was refined with (``term``) and that refinement's last step (``last``); the
+    result says whether it did.
     """
     score = orient.score(ref[orient.query])
     if sign * score <= sign * c.orientation:
@@ -597,7 +630,7 @@ def _adopt(
     error = curv.score(ref)
     if gated and error > c.curvature_error:
         return False
-    c.refined, c.orientation, c.trusted, c.term = ref, score, trusted, term
+    c.refined, c.orientation, c.trusted, c.term, c.last = ref, score, trusted, term, last
     c.curvature_error = error
     return True
 

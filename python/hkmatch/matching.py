@@ -26,7 +26,7 @@ import numpy as np
 
 from ._threads import check as _check_threads
 from ._threads import limit as _limit_threads
-from .choice import ORIENTATION_BAR, Choice, OrientationTest, choose
+from .choice import ORIENTATION_BAR, Choice, OrientationTest, choose, coarse_images
 from .heat import _check_ids, _check_times
 from .propagation import Problem, both_spectra, pointwise, residuals
 from .refine import OrientationTerm, read_rows, refine_map
@@ -442,12 +442,14 @@ def _match(
             full_map[pb.s_ids] = img
             full_dist[pb.s_ids] = dist
         else:
-            # a subsampling refinement reads the map on its samples only
-            rows = None
             if opt.refine:
+                # the refinement starts from the map the choice judged: the winner's
+                # coarse map, with images on the vertices the refinement reads (a
+                # subsampling refinement reads its samples only)
                 rows = read_rows(pb.src, pb.s_ids, len(pb.t_ids), opt.refine_vertices)
-            full_map = pointwise(pb, ch.best.fmap, rows)
-            if not opt.refine:  # otherwise `distance` describes the refined map only
+                full_map = coarse_images(pb, ch.best, pb.s_ids if rows is None else rows)
+            else:  # otherwise `distance` describes the refined map only
+                full_map = pointwise(pb, ch.best.fmap)
                 if sample is not None:
                     chosen, energy = _implied(pb, chosen, full_map, sample, threads)
                 full_dist[pb.s_ids] = residuals(

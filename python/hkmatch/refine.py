@@ -457,6 +457,38 @@ class _LeastSquares:
         return Li.T @ (Li @ (self.Aw[:, :ki].T @ B))  # type: ignore[no-any-return]
 
 
+class LastStep:
+    """The last step of a refinement: the images of any source vertices under its last ``C``.
+
+    Kept by the pool's coarse refinements (:func:`hkmatch.choice.coarse_images`) so that
+    the winner's coarse map can be read on more vertices without running it again.  A
+    vertex's image does not depend on which other vertices are mapped with it, so
+    :meth:`images` of a vertex is what the refinement gave it (or would have).
+    """
+
+    def __init__(
+        self,
+        source: Shape,
+        target: Shape,
+        phi_s: np.ndarray,
+        phi_t: np.ndarray,
+        C: np.ndarray,
+        sample: np.ndarray | None,
+        data: _Rows,
+    ) -> None:
+        self.source, self.target, self.phi_s, self.phi_t = source, target, phi_s, phi_t
+        self.C, self.sample, self.data = C, sample, data
+
+    def images(self, points: np.ndarray) -> np.ndarray:
+        """Target ids of the referenced source vertices ``points``."""
+        C, ki = self.C, self.C.shape[0]
+        if self.sample is None:  # every vertex in every iteration: the exact search
+            return self.data.nearest(self.phi_s[points, :ki] @ C, ki)
+        return _from_samples(
+            self.source, self.target, self.phi_s, self.phi_t, C, self.sample, self.data, points
+        )
+
+
 def read_rows(
     source: Shape, query: np.ndarray, n_data: int, max_vertices: int | None
 ) -> np.ndarray | None:
@@ -579,6 +611,44 @@ def refine_map(
     by side on half the thread budget each (:func:`hkmatch._threads.both`), so on two
     or more cores it costs about what one direction does with all of them.
     """
+    return _refine(
+        source,
+        target,
+        initial,
+        k=k,
+        k0=k0,
+        step=step,
+        orthogonal_init=orthogonal_init,
+        orthogonal_last=orthogonal_last,
+        max_vertices=max_vertices,
+        points=points,
+        bidirectional=bidirectional,
+        trusted=trusted,
+        polish=polish,
+        orientation=orientation,
+        local=local,
+    )[0]
+
+
+def _refine(
+    source: Shape,
+    target: Shape,
+    initial: Any,
+    *,
+    k: int | None = None,
+    k0: int | None = None,
+    step: int | None = None,
+    orthogonal_init: bool = True,
+    orthogonal_last: bool = True,
+    max_vertices: int | None = None,
+    points: Any = None,
+    bidirectional: bool = True,
+    trusted: Any = None,
+    polish: bool = True,
+    orientation: OrientationTerm | None = None,
+    local: bool = True,
+) -> tuple[np.ndarray, LastStep | None]:
+    """:func:`refine_map`, and its last step kept to map more points (None: nothing to map)."""
     if not isinstance(source, Shape):
         raise InputError(f"`source` must be an hkmatch.Shape, got {type(source).__name__}")
     if not isinstance(target, Shape):
@@ -645,7 +715,7 @@ def refine_map(
     query = np.flatnonzero(refined)
     data = np.flatnonzero(target.referenced)  # never map to an unreferenced vertex
     if query.size == 0:
-        return out
+        return out, None
     final = query
     if points is not None:
         pts = np.asarray(points, dtype=np.int64).reshape(-1)
@@ -685,6 +755,7 @@ def refine_map(
     if polished and local:
         first_local = next((i for i, ki in enumerate(sizes) if ki >= LOCAL_FROM * k), first_local)
 
+    last_step: LastStep | None = None
     every_back = np.ones(data_it.size, dtype=bool)  # the map back lands on samples only
     # the iterations alternate small products with the core's searches: one BLAS
     # thread for them (the last step's large product gets the budget back); the two
@@ -745,10 +816,11 @@ def refine_map(
                         go_fwd,
                         functools.partial(_mapped, rows_t, C.T, bwd, phi_s, nbr_s, ki, back),
                     )
-            elif not subsampled:
-                out[final] = fwd.nearest(phi_s[final, :ki] @ C, ki)  # data_it is data
             else:
-                out[final] = _from_samples(source, target, phi_s, phi_t, C, sample, fwd, final)
+                last_step = LastStep(
+                    source, target, phi_s, phi_t, C, sample if subsampled else None, fwd
+                )
+                out[final] = last_step.images(final)
     finally:
         serial.close()
-    return out
+    return out, last_step
