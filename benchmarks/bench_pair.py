@@ -4,8 +4,11 @@ The issue's 12.5k-vertex pair (SCAPE mesh000 -> mesh037, read in place from
 ``$HKMATCH_DATA``, default ``../shared/data``; never copied) matched with the defaults:
 
 - end to end: both shapes loaded fresh, both spectra computed (``--repeat`` runs);
-- cached: the shapes loaded from a spectrum cache filled once before (what a batch
-  over many shapes pays per pair);
+- cached: the shapes loaded from a spectrum cache filled once before (a pair whose
+  shapes a batch worker has not met yet);
+- shapes kept: the same two cached Shapes matched again, so their shape-only parts
+  (features, curvature, orientation operators, neighbour tables) are reused, as a
+  batch worker that holds both shapes pays per pair;
 - the baseline, in the same run: one scipy ``eigsh(L, 100, M, sigma=-1e-3)`` of the
   source, the exact shift-invert solve the pair's cost is compared with.
 
@@ -65,6 +68,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as cache:
         run(cache)  # fills the cache
         cached = [run(cache) for _ in range(args.repeat)]
+        kept = _kept(paths, cache, args.repeat, args.threads)
         ab = _ab_local(paths, cache, args.repeat, args.threads) if args.ab_local else None
     med_e2e = statistics.median(e2e)
     med_cached = statistics.median(c[0] for c in cached)
@@ -78,6 +82,12 @@ def main() -> None:
     print(
         f"spectra cached: {med_cached:.2f} s median of {args.repeat} "
         f"{[round(c[0], 2) for c in cached]}, {med_cached / base:.2f}x the baseline (target 1 s)"
+    )
+    med_kept = statistics.median(kept)
+    print(
+        f"shapes kept (the same two Shapes matched again, as a batch worker that holds "
+        f"them): {med_kept:.2f} s median of {args.repeat} {[round(x, 2) for x in kept]}, "
+        f"{med_kept / base:.2f}x the baseline"
     )
     stages = [k for k in cached[0][1] if k != "total"]
     print(
@@ -94,6 +104,20 @@ def main() -> None:
             f"pair {t_s:.2f} -> {t_l:.2f} s ({t_l / t_s:.2f}x) "
             "(every iteration searching -> default)"
         )
+
+
+def _kept(paths: list, cache: str, repeat: int, threads: int | None) -> list[float]:
+    """Seconds per match of two Shapes kept in memory (their shape-only parts reused)."""
+    import hkmatch
+
+    s, t = (hkmatch.Shape.load(p, cache_dir=cache) for p in paths)
+    hkmatch.match(s, t, threads=threads)
+    out = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        hkmatch.match(s, t, threads=threads)
+        out.append(time.perf_counter() - t0)
+    return out
 
 
 def _ab_local(
