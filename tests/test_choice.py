@@ -617,3 +617,37 @@ def test_the_final_refinement_starts_from_the_winners_coarse_map(
     # every row it reads (all of a small shape) is the winner's coarse map, refined
     np.testing.assert_array_equal(start, ch.coarse_images(pb, best, pb.s_ids))
     assert np.mean(start[pb.s_ids] != ch.pointwise(pb, best.fmap)[pb.s_ids]) > 0.05
+
+
+def test_coarse_images_below_the_pool_samples(monkeypatch):
+    """On a pair below ``POOL_REFINE_VERTICES`` vertices the coarse refinement runs on
+    every vertex (no samples): its last step is the exact search, and the final
+    refinement's start is still what re-running the winner's coarse refinement gives."""
+    import hkmatch.choice as ch
+    from hkmatch import matching
+    from hkmatch.datasets import articulated_pair
+
+    pair = articulated_pair(700, seed=3)
+    src, tgt = hkmatch.Shape(*pair.source), hkmatch.Shape(*pair.target)
+    assert src.n_vertices < ch.POOL_REFINE_VERTICES
+    chosen, starts = [], []
+    real_choose, real_refine = ch.choose, matching.refine_map
+
+    def spy_choose(pb, *args, **kwargs):
+        got = real_choose(pb, *args, **kwargs)
+        chosen.append((pb, got))
+        return got
+
+    def spy_refine(source, target, initial, **kwargs):
+        starts.append(np.array(initial))
+        return real_refine(source, target, initial, **kwargs)
+
+    monkeypatch.setattr(matching, "choose", spy_choose)
+    monkeypatch.setattr(matching, "refine_map", spy_refine)
+    hkmatch.match(src, tgt, k=40)
+    (pb, got), start = chosen[0], starts[0]
+    best = got.best
+    assert best.last is not None and best.last.sample is None
+    initial = ch.pointwise(pb, best.fmap)
+    oracle = ch._coarse(pb, initial, pb.s_ids, trusted=best.trusted, orientation=best.term)
+    np.testing.assert_array_equal(start[pb.s_ids], oracle[pb.s_ids])
