@@ -448,7 +448,7 @@ def _match(
                 # subsampling refinement reads its samples only)
                 rows = read_rows(pb.src, pb.s_ids, len(pb.t_ids), opt.refine_vertices)
                 full_map = coarse_images(pb, ch.best, pb.s_ids if rows is None else rows)
-            else:  # otherwise `distance` describes the refined map only
+            else:  # without a refinement `distance` describes this map
                 full_map = pointwise(pb, ch.best.fmap)
                 if sample is not None:
                     chosen, energy = _implied(pb, chosen, full_map, sample, threads)
