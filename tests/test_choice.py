@@ -588,11 +588,9 @@ def test_coarse_images_repeat_the_judged_coarse_map(figure_pair, figure_source, 
         coarse_images(pb, Candidate(1, np.eye(2), plain), need)
 
 
-def test_the_final_refinement_starts_from_the_winners_coarse_map(
-    figure_source, figure_target, monkeypatch
-):
-    """Step 8 refines the map the choice judged: the winner's coarse map (with its
-    images on the final refinement's rows), not a fresh map of its functional map."""
+def _spied_match(monkeypatch, source, target, **options):
+    """``hkmatch.match`` with its choice and its final refinement watched: ``(problem,
+    choice, orientation test, the refinement's initial map)``."""
     import hkmatch.choice as ch
     from hkmatch import matching
 
@@ -610,8 +608,18 @@ def test_the_final_refinement_starts_from_the_winners_coarse_map(
 
     monkeypatch.setattr(matching, "choose", spy_choose)
     monkeypatch.setattr(matching, "refine_map", spy_refine)
-    hkmatch.match(figure_source, figure_target)
-    (pb, got, orient), start = chosen[0], starts[0]
+    hkmatch.match(source, target, **options)
+    return (*chosen[0], starts[0])
+
+
+def test_the_final_refinement_starts_from_the_winners_coarse_map(
+    figure_source, figure_target, monkeypatch
+):
+    """Step 8 refines the map the choice judged: the winner's coarse map (with its
+    images on the final refinement's rows), not a fresh map of its functional map."""
+    import hkmatch.choice as ch
+
+    pb, got, orient, start = _spied_match(monkeypatch, figure_source, figure_target)
     best = got.best
     np.testing.assert_array_equal(start[orient.query], best.refined[orient.query])
     # every row it reads (all of a small shape) is the winner's coarse map, refined
@@ -624,28 +632,12 @@ def test_coarse_images_below_the_pool_samples(monkeypatch):
     every vertex (no samples): its last step is the exact search, and the final
     refinement's start is still what re-running the winner's coarse refinement gives."""
     import hkmatch.choice as ch
-    from hkmatch import matching
     from hkmatch.datasets import articulated_pair
 
     pair = articulated_pair(700, seed=3)
     src, tgt = hkmatch.Shape(*pair.source), hkmatch.Shape(*pair.target)
     assert src.n_vertices < ch.POOL_REFINE_VERTICES
-    chosen, starts = [], []
-    real_choose, real_refine = ch.choose, matching.refine_map
-
-    def spy_choose(pb, *args, **kwargs):
-        got = real_choose(pb, *args, **kwargs)
-        chosen.append((pb, got))
-        return got
-
-    def spy_refine(source, target, initial, **kwargs):
-        starts.append(np.array(initial))
-        return real_refine(source, target, initial, **kwargs)
-
-    monkeypatch.setattr(matching, "choose", spy_choose)
-    monkeypatch.setattr(matching, "refine_map", spy_refine)
-    hkmatch.match(src, tgt, k=40)
-    (pb, got), start = chosen[0], starts[0]
+    pb, got, _, start = _spied_match(monkeypatch, src, tgt, k=40)
     best = got.best
     assert best.last is not None and best.last.sample is None
     initial = ch.pointwise(pb, best.fmap)
