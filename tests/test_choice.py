@@ -247,7 +247,7 @@ def _folded_pool(src, tgt, truth):
         return float(geodesic_error(tgt, m[pts], truth[pts]).mean())
 
     # as the pool refines (on its samples only)
-    return initial, pb, orient, curv, need, err, _coarse(pb, initial, need)
+    return initial, pb, orient, curv, need, err, _coarse(pb, initial, need)[0]
 
 
 def test_repair_maps_a_turned_over_region_from_the_rest(figure_pair, figure_source, figure_target):
@@ -559,7 +559,7 @@ def test_coarse_images_repeat_the_judged_coarse_map(figure_pair, figure_source, 
     from its last step, as made (plain, from trusted cells, or with the orientation
     term): the images the pool read stay, and every other vertex gets what refining
     it with them would have given (the oracle: the refinement run again on all)."""
-    from hkmatch.choice import Candidate, _coarse, _coarse_run, coarse_images, orientation_term
+    from hkmatch.choice import Candidate, _coarse, coarse_images, orientation_term
 
     src, tgt, truth = figure_source, figure_target, figure_pair.truth
     initial, pb, orient, curv, need, err, plain = _folded_pool(src, tgt, truth)
@@ -571,12 +571,12 @@ def test_coarse_images_repeat_the_judged_coarse_map(figure_pair, figure_source, 
     term = orientation_term(pb, 1)
     maps = []
     for how in ({}, {"trusted": trusted}, {"orientation": term}):
-        ref, last = _coarse_run(pb, initial, part, **how)
+        ref, last = _coarse(pb, initial, part, **how)
         c = Candidate(0, np.eye(2), ref)
         c.last = last
         got = coarse_images(pb, c, need)
         np.testing.assert_array_equal(got[part], ref[part])
-        np.testing.assert_array_equal(got[need], _coarse(pb, initial, need, **how)[need])
+        np.testing.assert_array_equal(got[need], _coarse(pb, initial, need, **how)[0][need])
         # the other points were refined too (``ref`` kept their initial images)
         assert np.mean(got[rest] != ref[rest]) > 0.2
         maps.append(got)
@@ -641,5 +641,5 @@ def test_coarse_images_below_the_pool_samples(monkeypatch):
     best = got.best
     assert best.last is not None and best.last.sample is None
     initial = ch.pointwise(pb, best.fmap)
-    oracle = ch._coarse(pb, initial, pb.s_ids, trusted=best.trusted, orientation=best.term)
+    oracle, _ = ch._coarse(pb, initial, pb.s_ids, trusted=best.trusted, orientation=best.term)
     np.testing.assert_array_equal(start[pb.s_ids], oracle[pb.s_ids])

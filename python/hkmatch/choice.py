@@ -482,7 +482,7 @@ def evaluate_pool(
     out, initials = [], []
     for r, C in fits:
         initials.append(pointwise(pb, C, rows))
-        ref, last = _coarse_run(pb, initials[-1], need)
+        ref, last = _coarse(pb, initials[-1], need)
         c = Candidate(r, C, ref)
         c.last = last
         c.orientation = c.first_orientation = orient.score(ref[orient.query])
@@ -505,18 +505,14 @@ def evaluate_pool(
     return out
 
 
-def _coarse(pb: Problem, initial: np.ndarray, need: np.ndarray, **kwargs: object) -> np.ndarray:
-    """The pool's coarse refinement of ``initial``, with ``refine_map``'s other ``kwargs``.
-
-    On ``POOL_REFINE_VERTICES`` samples, images of ``need`` only, unpolished.
-    """
-    return _coarse_run(pb, initial, need, **kwargs)[0]
-
-
-def _coarse_run(
+def _coarse(
     pb: Problem, initial: np.ndarray, need: np.ndarray, **kwargs: object
 ) -> tuple[np.ndarray, LastStep | None]:
-    """:func:`_coarse` and its last step (:class:`hkmatch.refine.LastStep`)."""
+    """The pool's coarse refinement of ``initial``, with ``refine_map``'s other ``kwargs``.
+
+    On ``POOL_REFINE_VERTICES`` samples, images of ``need`` only, unpolished; with its
+    last step (:class:`hkmatch.refine.LastStep`).
+    """
     return _refine(
         pb.src,
         pb.tgt,
@@ -574,7 +570,7 @@ def _repair(
     trusted = orient.oriented(c.refined, sign)
     if trusted.all():
         return False
-    ref, last = _coarse_run(pb, initial, need, trusted=trusted)
+    ref, last = _coarse(pb, initial, need, trusted=trusted)
     return _adopt(c, ref, last, orient, curv, sign, trusted=trusted, term=c.term, gated=False)
 
 
@@ -601,7 +597,7 @@ def _reorient(
     0.042 -> 0.165); a part that was turned over carries the curvature better once
     turned back (mesh021 -> mesh045 at 50k: 0.391 -> 0.380).
     """
-    ref, last = _coarse_run(pb, initial, need, orientation=term)
+    ref, last = _coarse(pb, initial, need, orientation=term)
     return _adopt(c, ref, last, orient, curv, term.sign, trusted=None, term=term, gated=True)
 
 
