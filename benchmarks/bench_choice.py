@@ -1,0 +1,187 @@
+"""Where the error is: the choice against the best candidate of its own pool.
+
+    python benchmarks/bench_choice.py scape [--every K] [--limit N] [--subdivide]
+    python benchmarks/bench_choice.py tosca_r --pair horse15:horse7 [--pair ...]
+
+Every pair of the dataset (every K-th) is matched by ``hkmatch.match`` with its
+defaults.  Then every candidate of the pool the choice judged (step 6: the landmark
+sets and the landmark-free candidate) whose coarse map preserves the orientation
+(score > 0) is refined as the chosen one was (step 8, from its own coarse map, with its
+trusted cells and orientation term: ``hkmatch.choice.coarse_images`` and the match's
+final refinement) and scored against the ground truth like the chosen map
+(``hkmatch.evaluate.score``, flips counted).  The alternatives skip step 8's last
+check (a second refinement when the first lost the coarse map's orientation), which
+only the chosen map gets; that check changes one map of the four sets.
+
+Per pair: the chosen map's error, the best candidate's (the pool's oracle) and the
+candidates refined.  The summary splits what is left of the mean error:
+
+- **choice**: pairs where the choice lost more than 0.01 to the best of its pool;
+- **generation**: pairs whose best candidate is itself above 0.1 (no right map in the
+  pool, whatever the choice);
+- the rest is the accuracy of right maps (the refinement).
+
+``--subdivide`` matches both meshes subdivided once (4x the vertices, new vertices
+numbered at random, as ``bench_subdivision.py --shuffle``): the proxy for the held-out
+25k-52k-vertex humans.  Spectra are cached in $HKMATCH_CACHE when it is set.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+import warnings
+from pathlib import Path
+from typing import Any
+
+import hkmatch
+import numpy as np
+from hkmatch import matching
+from hkmatch.choice import coarse_images
+from hkmatch.evaluate import score
+from hkmatch.groundtruth import load_benchmark
+from hkmatch.refine import read_rows
+from hkmatch.shape import Shape
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _machine import DATA, cpu_model  # noqa: E402
+from bench_subdivision import subdivided  # noqa: E402
+
+#: the choice lost a pair when its map is this much worse than the pool's best
+LOST = 0.01
+#: a pool whose best refined candidate is above this error holds no right map
+NO_RIGHT_MAP = 0.1
+
+
+def recorded_match(src: Shape, tgt: Shape) -> tuple[hkmatch.Match, Any, Any]:
+    """``hkmatch.match(src, tgt)`` with its defaults, and the problem and choice it made."""
+    seen: dict[str, Any] = {}
+    real = matching.choose
+
+    def recording(pb: Any, *args: Any, **kwargs: Any) -> Any:
+        ch = real(pb, *args, **kwargs)
+        seen.update(pb=pb, choice=ch)
+        return ch
+
+    matching.choose = recording
+    try:
+        m = hkmatch.match(src, tgt)
+    finally:
+        matching.choose = real
+    if "choice" not in seen:
+        raise RuntimeError("the match made no choice (landmarks given, or no pool)")
+    return m, seen["pb"], seen["choice"]
+
+
+def refined(pb: Any, c: Any) -> np.ndarray:
+    """Candidate ``c`` refined as step 8 refines the chosen one (without its last check)."""
+    opt = matching.MatchOptions()
+    read = read_rows(pb.src, pb.s_ids, len(pb.t_ids), opt.refine_vertices)
+    start = coarse_images(pb, c, pb.s_ids if read is None else read)
+    return matching._final_refinement(pb.src, pb.tgt, start, opt, c.trusted, c.term)
+
+
+def pool_errors(src: Shape, tgt: Shape, truth: Any) -> tuple[hkmatch.Match, list[dict]]:
+    """``hkmatch.match(src, tgt)`` and a row per orientation-preserving pool candidate.
+
+    Each row: the candidate's ``index`` (-1: the landmark-free one), whether it was
+    ``chosen``, its coarse ``orientation`` and ``curvature_error``, and the ``error`` and
+    ``flipped`` of its fully refined map against ``truth`` (the chosen one's is the
+    match's own map).
+    """
+    m, pb, ch = recorded_match(src, tgt)
+    rows = []
+    for c in ch.evaluated:
+        if not ch.sign * c.orientation > 0:
+            continue
+        fm = m.map if c is ch.best else refined(pb, c)
+        sc = score(src, tgt, fm, truth).summary()
+        rows.append(
+            {
+                "index": c.index,
+                "chosen": c is ch.best,
+                "orientation": c.orientation,
+                "curvature_error": c.curvature_error,
+                "error": float(sc["mean"]),
+                "flipped": bool(sc.get("flipped")),
+            }
+        )
+    return m, rows
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("dataset", help="folder name under $HKMATCH_DATA (e.g. scape, tosca)")
+    ap.add_argument("--every", type=int, default=1, help="every K-th pair (default 1)")
+    ap.add_argument("--limit", type=int, help="at most N pairs")
+    ap.add_argument("--subdivide", action="store_true", help="both meshes subdivided once")
+    ap.add_argument(
+        "--pair", action="append", default=[], metavar="SRC:TGT", help="these pairs instead"
+    )
+    a = ap.parse_args()
+    b = load_benchmark(DATA / a.dataset)
+    pairs = [tuple(p.split(":", 1)) for p in a.pair] or b.pairs[:: a.every][: a.limit]
+    shapes: dict[str, tuple[Shape, int]] = {}
+
+    def get(name: str) -> tuple[Shape, int]:
+        """The shape matched, and the vertex count of the mesh as given."""
+        if name not in shapes:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                sh = Shape.load(b.mesh_path(name))
+            n = sh.n_vertices
+            shapes[name] = (subdivided(sh, True, seed=len(shapes)) if a.subdivide else sh, n)
+        return shapes[name]
+
+    what = " (both meshes subdivided once, new vertices shuffled)" if a.subdivide else ""
+    print(f"# {a.dataset}: the choice against the best candidate of its pool{what}")
+    print(f"\n{os.cpu_count()} cores, {cpu_model()}, hkmatch {hkmatch.__version__}")
+    print(f"command: python benchmarks/bench_choice.py {' '.join(sys.argv[1:])}\n")
+    print("| pair | n | chosen | error | best candidate | error | refined | s |")
+    print("|---|---|---|---|---|---|---|---|")
+    chosen, best = [], []
+    lost, no_right = [], []
+    for si, ti in pairs:
+        (S, ns), (T, nt) = get(si), get(ti)
+        # the truth's rows are original vertices: valid ids at both resolutions
+        gt = b.ground_truth(si, ti, n_source=ns, n_target=nt)
+        t0 = time.perf_counter()
+        _, rows = pool_errors(S, T, gt)
+        dt = time.perf_counter() - t0
+        me = next(r for r in rows if r["chosen"])
+        top = min(rows, key=lambda r: (r["error"], not r["chosen"]))
+        chosen.append(me["error"])
+        best.append(top["error"])
+        if me["error"] - top["error"] > LOST:
+            lost.append(f"{si} → {ti}")
+        if top["error"] > NO_RIGHT_MAP:
+            no_right.append(f"{si} → {ti}")
+
+        def name(r: dict) -> str:
+            return "descriptors" if r["index"] < 0 else f"set {r['index']}"
+
+        print(
+            f"| {si} → {ti} | {S.n_vertices} | {name(me)} | {me['error']:.3f}"
+            f"{' (flipped)' if me['flipped'] else ''} | {name(top)} | {top['error']:.3f} | "
+            f"{len(rows)} | {dt:.1f} |",
+            flush=True,
+        )
+    if not chosen:
+        print("\nno pairs")
+        return
+    print(
+        f"\n{len(chosen)} pairs: chosen {np.mean(chosen):.4f}, best of the pool "
+        f"{np.mean(best):.4f} (what a perfect choice would gain: "
+        f"{np.mean(chosen) - np.mean(best):.4f})"
+    )
+    print(f"choice lost more than {LOST} on {len(lost)}: {', '.join(lost) or '-'}")
+    print(
+        f"no candidate below {NO_RIGHT_MAP} (generation) on {len(no_right)}: "
+        f"{', '.join(no_right) or '-'}"
+    )
+
+
+if __name__ == "__main__":
+    main()
