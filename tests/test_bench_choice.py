@@ -4,10 +4,9 @@ import importlib.util
 import sys
 from pathlib import Path
 
+import hkmatch
 import numpy as np
 import pytest
-
-import hkmatch
 from hkmatch import datasets, matching
 from hkmatch.evaluate import score
 
