@@ -86,6 +86,9 @@ def refined(pb: Any, c: Any) -> np.ndarray:
 def pool_errors(src: Shape, tgt: Shape, truth: Any) -> tuple[hkmatch.Match, list[dict]]:
     """``hkmatch.match(src, tgt)`` and a row per orientation-preserving pool candidate.
 
+    The chosen candidate always has a row (when every candidate reverses the
+    orientation the choice still takes one).
+
     Each row: the candidate's ``index`` (-1: the landmark-free one), whether it was
     ``chosen``, its coarse ``orientation`` and ``curvature_error``, and the ``error`` and
     ``flipped`` of its fully refined map against ``truth`` (the chosen one's is the
@@ -94,7 +97,7 @@ def pool_errors(src: Shape, tgt: Shape, truth: Any) -> tuple[hkmatch.Match, list
     m, pb, ch = recorded_match(src, tgt)
     rows = []
     for c in ch.evaluated:
-        if not ch.sign * c.orientation > 0:
+        if c is not ch.best and not ch.sign * c.orientation > 0:
             continue
         fm = m.map if c is ch.best else refined(pb, c)
         sc = score(src, tgt, fm, truth).summary()

@@ -48,7 +48,7 @@ def test_pool_errors_score_every_oriented_candidate(bench, pair):
     chosen = [r for r in rows if r["chosen"]]
     assert len(chosen) == 1
     assert chosen[0]["error"] == pytest.approx(score(S, T, m.map, truth).summary()["mean"])
-    assert all(r["orientation"] > 0 and np.isfinite(r["error"]) for r in rows)
+    assert all((r["orientation"] > 0 or r["chosen"]) and np.isfinite(r["error"]) for r in rows)
     assert len({r["index"] for r in rows}) == len(rows) >= 2
     # an exact truth: the right map is among them, and the choice took it
     assert min(r["error"] for r in rows) < 0.05
