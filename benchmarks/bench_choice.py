@@ -6,12 +6,12 @@
 Every pair of the dataset (every K-th) is matched by ``hkmatch.match`` with its
 defaults.  Then every candidate of the pool the choice judged (step 6: the landmark
 sets and the landmark-free candidate) whose coarse map preserves the orientation
-(score > 0) is refined as the chosen one was (step 8, from its own coarse map, with its
-trusted cells and orientation term: ``hkmatch.choice.coarse_images`` and the match's
-final refinement) and scored against the ground truth like the chosen map
-(``hkmatch.evaluate.score``, flips counted).  The alternatives skip step 8's last
-check (a second refinement when the first lost the coarse map's orientation), which
-only the chosen map gets; that check changes one map of the four sets.
+(score > 0) is refined as the chosen one was (step 8 from its own coarse map, with its
+trusted cells and orientation term: ``hkmatch.matching.refined_candidate``) and scored
+against the ground truth like the chosen map (``hkmatch.evaluate.score``, flips
+counted).  The alternatives skip step 8's last checks (a second refinement when the
+first lost the coarse map's orientation, and the rescue), which only the chosen map
+gets.
 
 Per pair: the chosen map's error, the best candidate's (the pool's oracle) and the
 candidates refined.  The summary splits what is left of the mean error:
@@ -39,10 +39,8 @@ from typing import Any
 import hkmatch
 import numpy as np
 from hkmatch import matching
-from hkmatch.choice import coarse_images
 from hkmatch.evaluate import score
 from hkmatch.groundtruth import load_benchmark
-from hkmatch.refine import read_rows
 from hkmatch.shape import Shape
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -55,32 +53,31 @@ LOST = 0.01
 NO_RIGHT_MAP = 0.1
 
 
-def recorded_match(src: Shape, tgt: Shape) -> tuple[hkmatch.Match, Any, Any]:
-    """``hkmatch.match(src, tgt)`` with its defaults, and the problem and choice it made."""
+def recorded_match(src: Shape, tgt: Shape) -> tuple[hkmatch.Match, Any, Any, Any]:
+    """``hkmatch.match(src, tgt)`` with its defaults; the problem, the choice it made and
+    the candidate whose map it returned (the choice's, or the one step 8 rescued)."""
     seen: dict[str, Any] = {}
-    real = matching.choose
+    real_choose, real_rescue = matching.choose, matching.rescue
 
-    def recording(pb: Any, *args: Any, **kwargs: Any) -> Any:
-        ch = real(pb, *args, **kwargs)
-        seen.update(pb=pb, choice=ch)
+    def choosing(pb: Any, *args: Any, **kwargs: Any) -> Any:
+        ch = real_choose(pb, *args, **kwargs)
+        seen.update(pb=pb, choice=ch, winner=ch.best)
         return ch
 
-    matching.choose = recording
+    def rescuing(*args: Any, **kwargs: Any) -> Any:
+        got = real_rescue(*args, **kwargs)
+        if got is not None:
+            seen["winner"] = got[0]
+        return got
+
+    matching.choose, matching.rescue = choosing, rescuing
     try:
         m = hkmatch.match(src, tgt)
     finally:
-        matching.choose = real
+        matching.choose, matching.rescue = real_choose, real_rescue
     if "choice" not in seen:
         raise RuntimeError("the match made no choice (landmarks given, or no pool)")
-    return m, seen["pb"], seen["choice"]
-
-
-def refined(pb: Any, c: Any) -> np.ndarray:
-    """Candidate ``c`` refined as step 8 refines the chosen one (without its last check)."""
-    opt = matching.MatchOptions()
-    read = read_rows(pb.src, pb.s_ids, len(pb.t_ids), opt.refine_vertices)
-    start = coarse_images(pb, c, pb.s_ids if read is None else read)
-    return matching._final_refinement(pb.src, pb.tgt, start, opt, c.trusted, c.term)
+    return m, seen["pb"], seen["choice"], seen["winner"]
 
 
 def pool_errors(src: Shape, tgt: Shape, truth: Any) -> tuple[hkmatch.Match, list[dict]]:
@@ -94,17 +91,18 @@ def pool_errors(src: Shape, tgt: Shape, truth: Any) -> tuple[hkmatch.Match, list
     ``flipped`` of its fully refined map against ``truth`` (the chosen one's is the
     match's own map).
     """
-    m, pb, ch = recorded_match(src, tgt)
+    m, pb, ch, winner = recorded_match(src, tgt)
+    opt = matching.MatchOptions()
     rows = []
     for c in ch.evaluated:
-        if c is not ch.best and not ch.sign * c.orientation > 0:
+        if c is not winner and not ch.sign * c.orientation > 0:
             continue
-        fm = m.map if c is ch.best else refined(pb, c)
+        fm = m.map if c is winner else matching.refined_candidate(pb, c, opt)
         sc = score(src, tgt, fm, truth).summary()
         rows.append(
             {
                 "index": c.index,
-                "chosen": c is ch.best,
+                "chosen": c is winner,
                 "orientation": c.orientation,
                 "curvature_error": c.curvature_error,
                 "error": float(sc["mean"]),

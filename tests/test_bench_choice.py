@@ -33,13 +33,12 @@ def pair():
 
 def test_recorded_match_is_the_match_and_restores_choose(bench, pair):
     S, T, _ = pair
-    real = matching.choose
-    m, pb, ch = bench.recorded_match(S, T)
-    assert matching.choose is real
+    real = matching.choose, matching.rescue
+    m, pb, ch, winner = bench.recorded_match(S, T)
+    assert (matching.choose, matching.rescue) == real
+    assert winner is ch.best  # nothing rescued on this pair
     assert np.array_equal(m.map, hkmatch.match(S, T).map)
     assert ch.best in ch.evaluated and pb.src is S and pb.tgt is T
-    # the alternatives' refinement is step 8's: on the chosen candidate it gives the map
-    assert np.array_equal(bench.refined(pb, ch.best), m.map)
 
 
 def test_pool_errors_score_every_oriented_candidate(bench, pair):

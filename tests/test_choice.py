@@ -313,6 +313,42 @@ def test_a_repair_cannot_raise_the_bar(monkeypatch):
     assert got.best is repaired
 
 
+def test_only_a_repaired_candidate_below_the_bar_is_left_for_the_rescue(monkeypatch):
+    """``Choice.excluded``: below the bar, but raised by a repair (a right map with a
+    region still turned over); not one no repair moved, nor a reversing one."""
+    from types import SimpleNamespace
+
+    import hkmatch.choice as ch
+
+    n = 40
+    orient = SimpleNamespace(query=np.arange(n))
+    V = np.random.default_rng(0).standard_normal((n, 3))
+    pb = SimpleNamespace(tgt=SimpleNamespace(V_normalized=V))
+
+    def cand(index, first, now, curvature):
+        c = ch.Candidate(index, np.eye(2), np.roll(np.arange(n), 5 * index))
+        c.first_orientation, c.orientation, c.curvature_error = first, now, curvature
+        return c
+
+    right = cand(0, 0.9, 0.9, 0.3)
+    raised = cand(1, 0.1, 0.5, 0.6)  # bar 0.63
+    unmoved = cand(2, 0.4, 0.4, 0.7)
+    reversed_ = cand(3, -0.5, -0.5, 0.8)
+    pool = [right, raised, unmoved, reversed_]
+    monkeypatch.setattr(ch, "evaluate_pool", lambda *a, **k: pool)
+    monkeypatch.setattr(ch, "orientation_term", lambda *a, **k: None)
+    energies = np.array([1.0, 2.0, 3.0, 4.0])
+    got = ch.choose(
+        pb, None, energies, [0, 1, 2, 3], orient, resolve_flips=True, exclude_identity=False
+    )
+    assert got.best is right and got.bar == pytest.approx(0.63)
+    assert got.excluded == [raised]
+    got = ch.choose(
+        pb, None, energies, [0, 1, 2, 3], orient, resolve_flips=False, exclude_identity=False
+    )
+    assert got.excluded == []
+
+
 def test_geodesic_distortion_against_dijkstra(figure_source, figure_permuted):
     """Oracle: scipy's Dijkstra on the edge graph, every pair of the points."""
     from hkmatch.choice import geodesic_distortion
@@ -643,3 +679,104 @@ def test_coarse_images_below_the_pool_samples(monkeypatch):
     initial = ch.pointwise(pb, best.fmap)
     oracle, _ = ch._coarse(pb, initial, pb.s_ids, trusted=best.trusted, orientation=best.term)
     np.testing.assert_array_equal(start[pb.s_ids], oracle[pb.s_ids])
+
+
+def test_rescue_takes_an_excluded_candidate_whose_refined_map_wins(
+    figure_pair, figure_source, figure_target, monkeypatch
+):
+    """A candidate the orientation bar left out replaces the winner only when its refined
+    map reaches the bar and carries the curvature better than the winner's by more than
+    ``RESCUE_MARGIN``; of several, the lowest curvature error (the first on a tie)."""
+    import dataclasses
+
+    import hkmatch.choice as ch
+
+    truth = figure_pair.truth
+    pb, got, orient, _ = _spied_match(monkeypatch, figure_source, figure_target)
+    curv = ch.CurvatureTest(figure_source, figure_target, pb.ss)
+    assert 0 < got.bar < 1
+    folded, _ = folded_map(figure_source.V, truth, 1)
+    others = [c for c in got.evaluated if c is not got.best][:2]
+    assert len(others) == 2
+    calls = []
+
+    def refine(maps):
+        def f(c):
+            calls.append(c)
+            return maps[others.index(c)]
+
+        return f
+
+    none = dataclasses.replace(got, excluded=[])
+    assert ch.rescue(pb, none, orient, folded, refine([truth, truth])) is None and not calls
+    one = dataclasses.replace(got, excluded=others[:1])
+    c, fm, ratio = ch.rescue(pb, one, orient, folded, refine([truth]))
+    assert c is others[0] and fm is truth and calls == [others[0]]
+    assert ratio == pytest.approx(curv.score(folded) / curv.score(truth))
+    assert ratio > 1 / (1 - ch.RESCUE_MARGIN)
+    # the winner's own map: no margin; a bar it cannot reach: no rescue
+    assert ch.rescue(pb, one, orient, truth, refine([truth])) is None
+    assert (
+        ch.rescue(pb, dataclasses.replace(one, bar=1.01), orient, folded, refine([truth])) is None
+    )
+    # a margin it does not clear
+    margin = ch.RESCUE_MARGIN
+    monkeypatch.setattr(ch, "RESCUE_MARGIN", 1.0 - 0.99 / ratio)
+    assert ch.rescue(pb, one, orient, folded, refine([truth])) is None
+    monkeypatch.setattr(ch, "RESCUE_MARGIN", margin)
+    two = dataclasses.replace(got, excluded=others)
+    assert ch.rescue(pb, two, orient, folded, refine([truth, truth]))[0] is others[0]
+    worse = np.where(np.arange(len(truth)) % 7 == 0, truth[::-1], truth)
+    assert curv.score(worse) > curv.score(truth)
+    assert orient.score(worse[orient.query]) >= got.bar  # both pass: the curvature decides
+    assert ch.rescue(pb, two, orient, folded, refine([worse, truth]))[0] is others[1]
+
+
+def test_the_match_takes_a_rescued_candidate(figure_source, figure_target, monkeypatch):
+    """When the rescue returns a candidate, the match reports it: its refined map, its
+    landmarks and energy, and the ratio of the two curvature errors."""
+    from hkmatch import matching
+
+    seen = {}
+    real_choose = matching.choose
+
+    def spy_choose(pb, sets, energies, *args, **kwargs):
+        got = real_choose(pb, sets, energies, *args, **kwargs)
+        seen.update(pb=pb, choice=got, sets=sets, energies=energies)
+        return got
+
+    def rescued(pb, ch, orient, winner_map, refine):
+        seen["winner_map"] = winner_map.copy()
+        c = next(c for c in ch.evaluated if c is not ch.best and c.from_landmarks)
+        seen["c"], seen["map"] = c, refine(c)
+        return c, seen["map"], 1.5
+
+    monkeypatch.setattr(matching, "choose", spy_choose)
+    monkeypatch.setattr(matching, "rescue", rescued)
+    m = hkmatch.match(figure_source, figure_target)
+    c = seen["c"]
+    np.testing.assert_array_equal(m.map, seen["map"])
+    np.testing.assert_array_equal(m.landmarks, seen["sets"][c.index])
+    assert m.energy == float(seen["energies"][c.index])
+    assert m.origin == "landmarks" and m.runner_up_ratio == 1.5
+    # a candidate is refined as step 8 refines the winner: on the winner, its final map
+    best = seen["choice"].best
+    again = matching.refined_candidate(seen["pb"], best, matching.MatchOptions())
+    np.testing.assert_array_equal(again, seen["winner_map"])
+
+
+def test_symmetry_rescues_nothing(figure_source, monkeypatch):
+    """symmetry() keeps its choice: no candidate is left for a rescue."""
+    from hkmatch import matching
+
+    seen = []
+    real_choose = matching.choose
+
+    def spy_choose(*args, **kwargs):
+        got = real_choose(*args, **kwargs)
+        seen.append(got)
+        return got
+
+    monkeypatch.setattr(matching, "choose", spy_choose)
+    hkmatch.symmetry(figure_source)
+    assert seen and seen[0].excluded == []

@@ -37,6 +37,13 @@ map is kept.  The bar stays where the unrepaired pool put it, so a repair can on
 let a candidate in, never push another out.  A winner whose map the orientation
 term made is refined with the same term in :func:`hkmatch.match`'s final step.
 
+A coarse map can stay below the bar where the final refinement would turn its region
+back.  The candidates the bar left out although a repair raised them towards it
+(``Choice.excluded``) are therefore tried once more on their fully refined maps,
+after the winner's (:func:`rescue`, called by
+:func:`hkmatch.match` in step 8): one that reaches the bar there and carries the
+curvature better than the winner's refined map by more than ``RESCUE_MARGIN`` wins.
+
 Beside the landmark sets the pool holds one landmark-free candidate: the
 orientation-aware functional map that carries the shapes' wave kernel signatures
 (:func:`hkmatch.fmap.wave_kernel_signature`) onto each other.  It fails in other
@@ -47,7 +54,7 @@ orientation and curvature tests.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -72,6 +79,7 @@ __all__ = [
     "geodesic_distortion",
     "mean_curvature",
     "orientation_term",
+    "rescue",
 ]
 
 #: how far apart (in units of sqrt(target area)) two solutions' images must lie
@@ -114,6 +122,12 @@ DISTORTION_POINTS = 64
 #: front/back-turned body keeps the distances as well as the right map but not the
 #: heat kernel's energy, so neither signal alone may overrule the curvature here
 CONTESTED = 2 * NEAR_TIE
+#: a candidate the orientation bar left out replaces the winner when its fully refined
+#: map reaches the bar and carries the curvature better than the winner's refined map by
+#: more than this fraction (:func:`rescue`): twice ``CONTESTED``, since the two refined
+#: maps are compared in curvature alone, without the distortion or energy that confirm
+#: a contested call
+RESCUE_MARGIN = 2 * CONTESTED
 #: faces (at most) on which the orientation term's operators are integrated: every face
 #: up to about 50k vertices; beyond, faces spread over the surface, whose estimate of the
 #: operators is within about 2 % (SCAPE mesh021 subdivided to 50k vertices: 1.8 % on half
@@ -749,6 +763,11 @@ class Choice:
     runner_up_ratio: float
     evaluated: list[Candidate]
     sign: int
+    #: candidates the orientation bar left out although a repair raised their orientation
+    #: score (:func:`rescue` tries them on their refined maps); empty for symmetry()
+    excluded: list[Candidate] = field(default_factory=list)
+    #: the orientation bar (``ORIENTATION_BAR`` of the pool's best first score)
+    bar: float = 0.0
 
 
 def choose(
@@ -764,6 +783,8 @@ def choose(
     """Evaluate the pool and choose (see the module docs and :func:`hkmatch.match`, step 6)."""
     # symmetry(): the self-map wanted is the mirror, orientation reversing
     sign = (-1 if exclude_identity else 1) if resolve_flips else 0
+    excluded: list[Candidate] = []
+    top = 0.0
     # the landmark-free candidate needs the orientation term (it has no energy to
     # rank by) and is left out of symmetry(), whose self-map it would not find
     with _threads.serial_blas():  # small products between the core's parallel kernels
@@ -811,6 +832,14 @@ def choose(
             win = min(range(len(tied)), key=lambda i: (tied[i].distortion, i))
             ranked, qual = _to_front(ranked, qual, win)
         ranked, qual = _contest(pb, orient, ranked, qual)
+        if not exclude_identity:
+            # the ones a repair raised towards the bar: right maps with a region turned
+            # over; a candidate no repair moved is a part swap the refinement keeps
+            excluded = [
+                c
+                for c in evaluated
+                if c not in agree and sign * c.orientation > max(0.0, sign * c.first_orientation)
+            ]
     else:
         ranked = sorted(evaluated, key=lambda c: (c.energy, c.index))
         qual = np.array([c.energy for c in ranked])
@@ -832,4 +861,43 @@ def choose(
                 lo, hi = sorted((float(qual[0]), float(qv)))
                 ratio = hi / lo if lo > 0 else float("nan")
                 break
-    return Choice(best=best, runner_up_ratio=ratio, evaluated=evaluated, sign=sign)
+    return Choice(
+        best=best,
+        runner_up_ratio=ratio,
+        evaluated=evaluated,
+        sign=sign,
+        excluded=excluded,
+        bar=ORIENTATION_BAR * top,
+    )
+
+
+def rescue(
+    pb: Problem, ch: Choice, orient: OrientationTest, winner_map: np.ndarray, refine: Any
+) -> tuple[Candidate, np.ndarray, float] | None:
+    """A candidate the orientation bar left out whose refined map beats the winner's.
+
+    A coarse map can stay below the bar where the final refinement turns its region
+    back (SCAPE mesh033 -> mesh064 at 4x subdivision: the right set's coarse map scores
+    0.56 against a bar of 0.67 after its repairs, its refined map 0.94).  Every
+    candidate of ``ch.excluded`` is refined (``refine(candidate)`` gives its final
+    map); one whose refined map reaches the bar (``ch.bar``) and carries the curvature
+    better than ``winner_map`` (the winner's final map) by more than
+    ``RESCUE_MARGIN`` takes its place, the best of them if several.  Returns the
+    candidate, its refined map and the ratio of the two curvature errors (> 1), or None.
+    """
+    if not ch.excluded:
+        return None
+    curv = CurvatureTest(pb.src, pb.tgt, pb.ss)  # the choice's (its curvatures are cached)
+    base = curv.score(winner_map)
+    found: tuple[Candidate, np.ndarray, float] | None = None
+    for c in ch.excluded:
+        fm = refine(c)
+        if ch.sign * orient.score(fm[orient.query]) < ch.bar:
+            continue
+        cu = curv.score(fm)
+        if cu < (1.0 - RESCUE_MARGIN) * base and (found is None or cu < found[2]):
+            found = (c, fm, cu)
+    if found is None:
+        return None
+    c, fm, cu = found
+    return c, fm, (base / cu if cu > 0 else float("inf"))

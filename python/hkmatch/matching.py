@@ -26,7 +26,15 @@ import numpy as np
 
 from ._threads import check as _check_threads
 from ._threads import limit as _limit_threads
-from .choice import ORIENTATION_BAR, Choice, OrientationTest, choose, coarse_images
+from .choice import (
+    ORIENTATION_BAR,
+    Candidate,
+    Choice,
+    OrientationTest,
+    choose,
+    coarse_images,
+    rescue,
+)
 from .heat import _check_ids, _check_times
 from .propagation import Problem, both_spectra, pointwise, residuals
 from .refine import OrientationTerm, read_rows, refine_map
@@ -341,6 +349,12 @@ def match(
        less than 0.7 of the orientation score of the winner's coarse map, the
        refinement is run again with its first functional map fitted on the
        cells the coarse map keeps oriented, and the better-oriented map is kept.
+       A candidate that step 6's orientation bar left out although its repairs
+       raised it towards the bar is refined the same way; when its
+       refined map reaches the bar and carries the curvature better than the
+       winner's refined map by more than ``RESCUE_MARGIN`` (12 %), it takes the
+       winner's place (:func:`hkmatch.choice.rescue`; ``runner_up_ratio`` is then
+       the ratio of the two refined maps' curvature errors).
        ``distance`` and ``orientation`` then describe the refined map.
 
     With ``landmarks=[(p, q), ...]`` steps 3-6 are skipped and the map is
@@ -424,12 +438,7 @@ def _match(
             if c.from_landmarks:
                 scores[c.index] = c.orientation
         cands, sols, ratio = found.candidates, found.solutions(scores), ch.runner_up_ratio
-        if ch.best.from_landmarks:
-            chosen, energy = found.sets[ch.best.index], float(found.energies[ch.best.index])
-        else:
-            # the landmark-free candidate: landmarks are implied once the map is known
-            origin, sample = "descriptors", found.sample
-            chosen, energy = found.sets[found.rank[0]].copy(), float("nan")
+        chosen, energy, origin, sample = _chosen(found, ch.best)
     else:
         chosen = lm_user
         with prog.stage("energy"):
@@ -463,6 +472,13 @@ def _match(
             full_map = _final_refinement(src, tgt, initial, opt, trusted, term)
             if lm_user is None and ch.sign and trusted is None:
                 full_map = _kept_oriented(src, tgt, initial, full_map, ch, orient, opt)
+            if lm_user is None:
+                saved = rescue(pb, ch, orient, full_map, lambda c: refined_candidate(pb, c, opt))
+                if saved is not None:
+                    # a candidate the bar left out, right once refined: it wins, and the
+                    # ratio is of the two refined maps' curvature errors
+                    best, full_map, ratio = saved
+                    chosen, energy, origin, sample = _chosen(found, best)
             if sample is not None:
                 chosen, energy = _implied(pb, chosen, full_map, sample, threads)
             full_dist[pb.s_ids] = residuals(pb, chosen, bool(opt.hks), full_map[pb.s_ids], threads)
@@ -484,6 +500,28 @@ def _match(
         params=opt.params(len(pb.times), not auto),
         origin=origin,
     )
+
+
+def _chosen(found: Any, best: Any) -> tuple[np.ndarray, float, str, np.ndarray | None]:
+    """Landmarks, energy, origin and search sample of the candidate ``best`` of a search.
+
+    The landmark-free candidate has its landmarks implied once the map is known (from
+    the search ``sample``; the lowest-energy set stands in until then).
+    """
+    if best.from_landmarks:
+        return found.sets[best.index], float(found.energies[best.index]), "landmarks", None
+    return found.sets[found.rank[0]].copy(), float("nan"), "descriptors", found.sample
+
+
+def refined_candidate(pb: Problem, c: Candidate, opt: MatchOptions) -> np.ndarray:
+    """Pool candidate ``c`` refined as step 8 refines the winner.
+
+    From its coarse map as the choice judged it (:func:`hkmatch.choice.coarse_images`,
+    on the rows the refinement reads), with its trusted cells and orientation term.
+    """
+    rows = read_rows(pb.src, pb.s_ids, len(pb.t_ids), opt.refine_vertices)
+    start = coarse_images(pb, c, pb.s_ids if rows is None else rows)
+    return _final_refinement(pb.src, pb.tgt, start, opt, c.trusted, c.term)
 
 
 def _final_refinement(
