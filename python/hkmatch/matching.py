@@ -452,11 +452,8 @@ def _match(
             full_dist[pb.s_ids] = dist
         else:
             if opt.refine:
-                # the refinement starts from the map the choice judged: the winner's
-                # coarse map, with images on the vertices the refinement reads (a
-                # subsampling refinement reads its samples only)
-                rows = read_rows(pb.src, pb.s_ids, len(pb.t_ids), opt.refine_vertices)
-                full_map = coarse_images(pb, ch.best, pb.s_ids if rows is None else rows)
+                # the refinement starts from the map the choice judged
+                full_map = _refinement_start(pb, ch.best, opt)
             else:  # without a refinement `distance` describes this map
                 full_map = pointwise(pb, ch.best.fmap)
                 if sample is not None:
@@ -513,14 +510,23 @@ def _chosen(found: Any, best: Any) -> tuple[np.ndarray, float, str, np.ndarray |
     return found.sets[found.rank[0]].copy(), float("nan"), "descriptors", found.sample
 
 
+def _refinement_start(pb: Problem, c: Candidate, opt: MatchOptions) -> np.ndarray:
+    """Pool candidate ``c``'s coarse map as the choice judged it, the start of step 8.
+
+    With images on the vertices the refinement reads (a subsampling refinement reads
+    its samples only; :func:`hkmatch.choice.coarse_images`).
+    """
+    rows = read_rows(pb.src, pb.s_ids, len(pb.t_ids), opt.refine_vertices)
+    return coarse_images(pb, c, pb.s_ids if rows is None else rows)
+
+
 def refined_candidate(pb: Problem, c: Candidate, opt: MatchOptions) -> np.ndarray:
     """Pool candidate ``c`` refined as step 8 refines the winner.
 
-    From its coarse map as the choice judged it (:func:`hkmatch.choice.coarse_images`,
-    on the rows the refinement reads), with its trusted cells and orientation term.
+    From its coarse map as the choice judged it (:func:`_refinement_start`), with its
+    trusted cells and orientation term.
     """
-    rows = read_rows(pb.src, pb.s_ids, len(pb.t_ids), opt.refine_vertices)
-    start = coarse_images(pb, c, pb.s_ids if rows is None else rows)
+    start = _refinement_start(pb, c, opt)
     return _final_refinement(pb.src, pb.tgt, start, opt, c.trusted, c.term)
 
 
