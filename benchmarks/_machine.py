@@ -54,3 +54,25 @@ def agreement_line(rows: list, label: str, digits: int) -> str:
         f"({label}); flips {int(r[:, 2].sum())} → {int(r[:, 3].sum())}; within {BAR} of "
         f"each other: {within}/{len(r)}"
     )
+
+
+def add_pair_options(ap, every: int) -> None:
+    """The dataset and pair options of the per-pair benchmarks (dataset, --every,
+    --limit, --pair); read them with :func:`selected_pairs`."""
+    ap.add_argument("dataset", help="folder name under $HKMATCH_DATA (e.g. scape, tosca_r)")
+    ap.add_argument("--every", type=int, default=every, help=f"every K-th pair (default {every})")
+    ap.add_argument("--limit", type=int, help="at most N pairs")
+    ap.add_argument(
+        "--pair", action="append", default=[], metavar="SRC:TGT", help="these pairs instead"
+    )
+
+
+def selected_pairs(ap, a):
+    """``(benchmark, pairs)`` of the options of :func:`add_pair_options`: the ``--pair``
+    pairs, else every K-th pair of the dataset's ``pairs.tsv``, at most ``--limit``."""
+    from hkmatch.groundtruth import load_benchmark
+
+    if a.every < 1:
+        ap.error("--every must be at least 1")
+    b = load_benchmark(DATA / a.dataset)
+    return b, [tuple(p.split(":", 1)) for p in a.pair] or b.pairs[:: a.every][: a.limit]

@@ -40,11 +40,10 @@ import hkmatch
 import numpy as np
 from hkmatch import matching
 from hkmatch.evaluate import score
-from hkmatch.groundtruth import load_benchmark
 from hkmatch.shape import Shape
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _machine import DATA, cpu_model  # noqa: E402
+from _machine import add_pair_options, cpu_model, selected_pairs  # noqa: E402
 from bench_subdivision import subdivided  # noqa: E402
 
 #: the choice lost a pair when its map is this much worse than the pool's best
@@ -114,16 +113,10 @@ def pool_errors(src: Shape, tgt: Shape, truth: Any) -> tuple[hkmatch.Match, list
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("dataset", help="folder name under $HKMATCH_DATA (e.g. scape, tosca)")
-    ap.add_argument("--every", type=int, default=1, help="every K-th pair (default 1)")
-    ap.add_argument("--limit", type=int, help="at most N pairs")
+    add_pair_options(ap, every=1)
     ap.add_argument("--subdivide", action="store_true", help="both meshes subdivided once")
-    ap.add_argument(
-        "--pair", action="append", default=[], metavar="SRC:TGT", help="these pairs instead"
-    )
     a = ap.parse_args()
-    b = load_benchmark(DATA / a.dataset)
-    pairs = [tuple(p.split(":", 1)) for p in a.pair] or b.pairs[:: a.every][: a.limit]
+    b, pairs = selected_pairs(ap, a)
     shapes: dict[str, tuple[Shape, int]] = {}
 
     def get(name: str) -> tuple[Shape, int]:

@@ -28,11 +28,10 @@ from pathlib import Path
 import hkmatch
 import numpy as np
 from hkmatch.evaluate import score
-from hkmatch.groundtruth import load_benchmark
 from hkmatch.shape import Shape
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _machine import DATA, agreement_line, cpu_model, timed_match  # noqa: E402
+from _machine import add_pair_options, agreement_line, cpu_model, selected_pairs, timed_match  # noqa: E402
 
 
 def renumbered(shape: Shape, seed: int) -> tuple[Shape, np.ndarray]:
@@ -45,18 +44,10 @@ def renumbered(shape: Shape, seed: int) -> tuple[Shape, np.ndarray]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("dataset", help="folder name under $HKMATCH_DATA (e.g. scape, tosca_r)")
-    ap.add_argument("--every", type=int, default=8, help="every K-th pair (default 8)")
-    ap.add_argument("--limit", type=int, help="at most N pairs")
+    add_pair_options(ap, every=8)
     ap.add_argument("--seed", type=int, default=1, help="seed of the permutations (default 1)")
-    ap.add_argument(
-        "--pair", action="append", default=[], metavar="SRC:TGT", help="these pairs instead"
-    )
     a = ap.parse_args()
-    if a.every < 1:
-        ap.error("--every must be at least 1")
-    b = load_benchmark(DATA / a.dataset)
-    pairs = [tuple(p.split(":", 1)) for p in a.pair] or b.pairs[:: a.every][: a.limit]
+    b, pairs = selected_pairs(ap, a)
 
     print(f"# {a.dataset}: meshes as given vs every vertex renumbered (seed {a.seed})")
     print(f"\n{os.cpu_count()} cores, {cpu_model()}, hkmatch {hkmatch.__version__}")

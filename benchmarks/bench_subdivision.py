@@ -28,11 +28,10 @@ import hkmatch
 import numpy as np
 import trimesh
 from hkmatch.evaluate import score
-from hkmatch.groundtruth import load_benchmark
 from hkmatch.shape import Shape
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _machine import DATA, agreement_line, cpu_model, timed_match  # noqa: E402
+from _machine import add_pair_options, agreement_line, cpu_model, selected_pairs, timed_match  # noqa: E402
 
 
 def subdivided(shape: Shape, shuffle: bool, seed: int) -> Shape:
@@ -50,16 +49,10 @@ def subdivided(shape: Shape, shuffle: bool, seed: int) -> Shape:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("dataset", help="folder name under $HKMATCH_DATA (e.g. scape, tosca)")
-    ap.add_argument("--every", type=int, default=8, help="every K-th pair (default 8)")
-    ap.add_argument("--limit", type=int, help="at most N pairs")
+    add_pair_options(ap, every=8)
     ap.add_argument("--shuffle", action="store_true", help="permute the new vertices")
-    ap.add_argument(
-        "--pair", action="append", default=[], metavar="SRC:TGT", help="these pairs instead"
-    )
     a = ap.parse_args()
-    b = load_benchmark(DATA / a.dataset)
-    pairs = [tuple(p.split(":", 1)) for p in a.pair] or b.pairs[:: a.every][: a.limit]
+    b, pairs = selected_pairs(ap, a)
     coarse: dict[str, Shape] = {}
     fine: dict[str, Shape] = {}
 
