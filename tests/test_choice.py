@@ -349,6 +349,43 @@ def test_only_a_repaired_candidate_below_the_bar_is_left_for_the_rescue(monkeypa
     assert got.excluded == []
 
 
+def test_the_candidates_the_distortion_overruled_are_kept_best_curvature_first(monkeypatch):
+    """``Choice.overruled``: every candidate let in with a lower curvature error than the
+    winner's, in order of curvature error; none when the curvature chose."""
+    from types import SimpleNamespace
+
+    import hkmatch.choice as ch
+
+    n = 40
+    orient = SimpleNamespace(query=np.arange(n))
+    V = np.random.default_rng(0).standard_normal((n, 3))
+    pb = SimpleNamespace(tgt=SimpleNamespace(V_normalized=V))
+
+    def cand(index, curvature, distortion):
+        c = ch.Candidate(index, np.eye(2), np.roll(np.arange(n), 5 * index))
+        c.first_orientation = c.orientation = 0.9
+        c.curvature_error, c._d = curvature, distortion
+        return c
+
+    def measure(pb_, orient_, cands):
+        for c in cands:
+            c.distortion = c._d
+
+    monkeypatch.setattr(ch, "_measure_distortions", measure)
+    monkeypatch.setattr(ch, "orientation_term", lambda *a, **k: None)
+    for dists, best, overruled in (
+        ((0.05, 0.04, 0.03, 0.01), 2, [0, 1]),  # the third-best curvature keeps the distances
+        ((0.01, 0.03, 0.04, 0.02), 0, []),  # the curvature's own choice
+    ):
+        pool = [cand(i, cu, d) for i, (cu, d) in enumerate(zip((0.300, 0.304, 0.306, 0.5), dists))]
+        monkeypatch.setattr(ch, "evaluate_pool", lambda *a, pool=pool, **k: pool)
+        got = ch.choose(
+            pb, None, np.ones(4), [0, 1, 2, 3], orient, resolve_flips=True, exclude_identity=False
+        )
+        assert got.best is pool[best]
+        assert [c.index for c in got.overruled] == overruled
+
+
 def test_geodesic_distortion_against_dijkstra(figure_source, figure_permuted):
     """Oracle: scipy's Dijkstra on the edge graph, every pair of the points."""
     from hkmatch.choice import geodesic_distortion
@@ -407,6 +444,8 @@ def test_a_near_tie_is_decided_by_the_geodesic_distortion(
         )
         assert (got.best is right) is right_wins
         assert got.runner_up_ratio == pytest.approx(0.300 / wrong_curvature)
+        # the distortion overruled the lower curvature error: left for the rescue
+        assert got.overruled == ([wrong] if right_wins else [])
         if right_wins:
             assert right.distortion == pytest.approx(0.0, abs=1e-12)
             assert wrong.distortion > 0.01
@@ -453,14 +492,14 @@ def test_a_contested_call_needs_the_energy_and_the_distortion(
 
     # the folded map leads by 4 %; the right one has the lower energy and distortion
     got, (wrong, right) = run((folded, 0.288), (truth, 0.300), [1.0, 0.9])
-    assert got.best is right
+    assert got.best is right and got.overruled == [wrong]
     assert right.distortion == pytest.approx(0.0, abs=1e-12) and wrong.distortion > 0.01
     # reported as ambiguous: the ratio to the curvature's choice, though the two maps
     # differ on half of the figure only (not a clearly different solution)
     assert got.runner_up_ratio == pytest.approx(0.300 / 0.288)
     # its energy is higher: the curvature decides, and no distortion is measured
     got, (wrong, right) = run((folded, 0.288), (truth, 0.300), [1.0, 1.1])
-    assert got.best is wrong
+    assert got.best is wrong and got.overruled == []
     assert np.isnan(right.distortion) and np.isnan(wrong.distortion)
     # more than CONTESTED behind: the curvature decides whatever the energy
     got, (wrong, right) = run((folded, 0.280), (truth, 0.300), [1.0, 0.9])
@@ -724,6 +763,16 @@ def test_rescue_takes_an_excluded_candidate_whose_refined_map_wins(
     monkeypatch.setattr(ch, "RESCUE_MARGIN", 1.0 - 0.99 / ratio)
     assert ch.rescue(pb, one, orient, folded, refine([truth])) is None
     monkeypatch.setattr(ch, "RESCUE_MARGIN", margin)
+    # a candidate the distortion overruled is tried the same way, after the excluded
+    over = dataclasses.replace(got, excluded=[], overruled=others[:1])
+    calls.clear()
+    c, fm, _ = ch.rescue(pb, over, orient, folded, refine([truth]))
+    assert c is others[0] and fm is truth and calls == [others[0]]
+    assert ch.rescue(pb, over, orient, truth, refine([truth])) is None
+    both = dataclasses.replace(got, excluded=others[1:], overruled=others[:1])
+    calls.clear()
+    assert ch.rescue(pb, both, orient, folded, refine([truth, truth]))[0] is others[1]
+    assert calls == [others[1], others[0]]
     two = dataclasses.replace(got, excluded=others)
     assert ch.rescue(pb, two, orient, folded, refine([truth, truth]))[0] is others[0]
     worse = np.where(np.arange(len(truth)) % 7 == 0, truth[::-1], truth)
@@ -779,4 +828,4 @@ def test_symmetry_rescues_nothing(figure_source, monkeypatch):
 
     monkeypatch.setattr(matching, "choose", spy_choose)
     hkmatch.symmetry(figure_source)
-    assert seen and seen[0].excluded == []
+    assert seen and seen[0].excluded == [] and seen[0].overruled == []

@@ -38,8 +38,11 @@ let a candidate in, never push another out.  A winner whose map the orientation
 term made is refined with the same term in :func:`hkmatch.match`'s final step.
 
 A coarse map can stay below the bar where the final refinement would turn its region
-back.  The candidates the bar left out although a repair raised them towards it
-(``Choice.excluded``) are therefore tried once more on their fully refined maps,
+back, and the geodesic distortion that decides a near-tie keeps the distances of a
+front/back-turned body as well as the right map's.  The candidates the bar left out
+although a repair raised them towards it (``Choice.excluded``), and those with a
+lower curvature error than the winner's that the distortion overruled
+(``Choice.overruled``), are therefore tried once more on their fully refined maps,
 after the winner's (:func:`rescue`, called by
 :func:`hkmatch.match` in step 8): one that reaches the bar there and carries the
 curvature better than the winner's refined map by more than ``RESCUE_MARGIN`` wins.
@@ -768,6 +771,10 @@ class Choice:
     excluded: list[Candidate] = field(default_factory=list)
     #: the orientation bar (``ORIENTATION_BAR`` of the pool's best first score)
     bar: float = 0.0
+    #: candidates the bar let in with a lower curvature error than the winner's, which
+    #: the geodesic distortion overruled (a near-tie or a contested call); blind to a
+    #: front/back-turned body, it is checked on the refined maps (:func:`rescue`)
+    overruled: list[Candidate] = field(default_factory=list)
 
 
 def choose(
@@ -784,6 +791,7 @@ def choose(
     # symmetry(): the self-map wanted is the mirror, orientation reversing
     sign = (-1 if exclude_identity else 1) if resolve_flips else 0
     excluded: list[Candidate] = []
+    overruled: list[Candidate] = []
     top = 0.0
     # the landmark-free candidate needs the orientation term (it has no energy to
     # rank by) and is left out of symmetry(), whose self-map it would not find
@@ -833,6 +841,9 @@ def choose(
             ranked, qual = _to_front(ranked, qual, win)
         ranked, qual = _contest(pb, orient, ranked, qual)
         if not exclude_identity:
+            # the distortion's call against a lower curvature error, best curvature first
+            lower = sorted((qv, i) for i, qv in enumerate(qual) if i and qv < qual[0])
+            overruled = [ranked[i] for _, i in lower]
             # the ones a repair raised towards the bar: right maps with a region turned
             # over; a candidate no repair moved is a part swap the refinement keeps
             excluded = [
@@ -868,29 +879,35 @@ def choose(
         sign=sign,
         excluded=excluded,
         bar=ORIENTATION_BAR * top,
+        overruled=overruled,
     )
 
 
 def rescue(
     pb: Problem, ch: Choice, orient: OrientationTest, winner_map: np.ndarray, refine: Any
 ) -> tuple[Candidate, np.ndarray, float] | None:
-    """A candidate the orientation bar left out whose refined map beats the winner's.
+    """A candidate the coarse maps' tests left out whose refined map beats the winner's.
 
     A coarse map can stay below the bar where the final refinement turns its region
     back (SCAPE mesh033 -> mesh064 at 4x subdivision: the right set's coarse map scores
-    0.56 against a bar of 0.67 after its repairs, its refined map 0.94).  Every
-    candidate of ``ch.excluded`` is refined (``refine(candidate)`` gives its final
-    map); one whose refined map reaches the bar (``ch.bar``) and carries the curvature
-    better than ``winner_map`` (the winner's final map) by more than
-    ``RESCUE_MARGIN`` takes its place, the best of them if several.  Returns the
-    candidate, its refined map and the ratio of the two curvature errors (> 1), or None.
+    0.56 against a bar of 0.67 after its repairs, its refined map 0.94).  And the
+    geodesic distortion that decides a near-tie cannot tell a front/back-turned body
+    from the right one (both keep the distances; SCAPE mesh030 -> mesh049 with four
+    small holes in each shape: the right set's coarse map is 0.6 % ahead in curvature
+    and 70 % behind in distortion, its refined map 20 % ahead in curvature).  Every
+    candidate of ``ch.excluded``, then of ``ch.overruled``, is refined
+    (``refine(candidate)`` gives its final map); one whose refined map reaches the bar
+    (``ch.bar``) and carries the curvature better than ``winner_map`` (the winner's
+    final map) by more than ``RESCUE_MARGIN`` takes its place, the best of them if
+    several.  Returns the candidate, its refined map and the ratio of the two
+    curvature errors (> 1), or None.
     """
-    if not ch.excluded:
+    if not ch.excluded and not ch.overruled:
         return None
     curv = CurvatureTest(pb.src, pb.tgt, pb.ss)  # the choice's (its curvatures are cached)
     base = curv.score(winner_map)
     found: tuple[Candidate, np.ndarray, float] | None = None
-    for c in ch.excluded:
+    for c in ch.excluded + ch.overruled:
         fm = refine(c)
         if ch.sign * orient.score(fm[orient.query]) < ch.bar:
             continue

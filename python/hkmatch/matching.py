@@ -350,7 +350,9 @@ def match(
        refinement is run again with its first functional map fitted on the
        cells the coarse map keeps oriented, and the better-oriented map is kept.
        A candidate that step 6's orientation bar left out although its repairs
-       raised it towards the bar is refined the same way; when its
+       raised it towards the bar, and one with a lower curvature error than the
+       winner's that the geodesic distortion overruled (which cannot see a
+       front/back-turned body), is refined the same way; when its
        refined map reaches the bar and carries the curvature better than the
        winner's refined map by more than ``RESCUE_MARGIN`` (12 %), it takes the
        winner's place (:func:`hkmatch.choice.rescue`; ``runner_up_ratio`` is then
