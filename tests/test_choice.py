@@ -511,6 +511,99 @@ def test_a_contested_call_needs_the_energy_and_the_distortion(
     assert wrong.distortion > right.distortion
 
 
+def test_a_descriptor_winner_is_contested_with_the_energy_its_map_implies(
+    monkeypatch, figure_source, figure_permuted
+):
+    """The landmark-free candidate has no landmark energy of its own: ``implied`` gives
+    the energy of the landmarks its coarse map implies, and a landmark candidate with a
+    lower energy and distortion takes its place; without ``implied`` it is not contested,
+    and ``implied`` is asked only when the descriptor candidate leads."""
+    from types import SimpleNamespace
+
+    import hkmatch.choice as ch
+
+    S, (T, truth) = figure_source, figure_permuted
+    folded, _ = folded_map(S.V, truth, 1)
+    pb = SimpleNamespace(src=S, tgt=T)
+    orient = SimpleNamespace(query=np.arange(0, S.n_vertices, 11))
+
+    def run(leads, implied):
+        desc = ch.Candidate(-1, np.eye(2), folded if leads else truth)
+        sets = ch.Candidate(0, np.eye(2), truth if leads else folded)
+        desc.curvature_error, sets.curvature_error = (0.288, 0.300) if leads else (0.300, 0.288)
+        for c in (desc, sets):
+            c.first_orientation = c.orientation = 0.95
+        monkeypatch.setattr(ch, "evaluate_pool", lambda *a, **k: [desc, sets])
+        monkeypatch.setattr(ch, "orientation_term", lambda *a, **k: None)
+        asked = []
+
+        def energy(c):
+            asked.append(c)
+            return implied
+
+        got = ch.choose(
+            pb,
+            None,
+            np.array([0.9]),
+            [0],
+            orient,
+            resolve_flips=True,
+            exclude_identity=False,
+            implied=None if implied is None else energy,
+        )
+        return got, desc, sets, asked
+
+    got, desc, sets, asked = run(True, 1.0)
+    assert got.best is sets and asked == [desc]
+    assert sets.distortion == pytest.approx(0.0, abs=1e-12) and desc.distortion > 0.01
+    assert got.overruled == [desc]
+    # the map implies a lower energy than the set's: the curvature decides
+    got, desc, sets, asked = run(True, 0.8)
+    assert got.best is desc and asked == [desc] and np.isnan(sets.distortion)
+    # no energy to compare with: not contested
+    got, desc, sets, _ = run(True, None)
+    assert got.best is desc and np.isnan(sets.distortion)
+    # a landmark winner: nothing is asked
+    got, desc, sets, asked = run(False, 1.0)
+    assert got.best is sets and asked == []
+
+
+def test_the_implied_energy_is_that_of_the_search_landmarks_and_their_images(
+    figure_source, figure_target, monkeypatch
+):
+    """``implied`` (what the match gives the choice): the heat-kernel-map energy, on the
+    search sample, of the sets' source landmarks (every set has the same ones) and their
+    images under the candidate's coarse map; for the descriptor candidate too."""
+    import hkmatch.choice as ch
+    from hkmatch import matching
+
+    seen = {}
+    real_choose, real_search = matching.choose, matching.search
+
+    def spy_search(*args, **kwargs):
+        seen["found"] = real_search(*args, **kwargs)
+        return seen["found"]
+
+    def spy_choose(pb, *args, **kwargs):
+        seen.update(pb=pb, implied=kwargs["implied"])
+        seen["choice"] = real_choose(pb, *args, **kwargs)
+        return seen["choice"]
+
+    monkeypatch.setattr(matching, "search", spy_search)
+    monkeypatch.setattr(matching, "choose", spy_choose)
+    hkmatch.match(figure_source, figure_target)
+    found, pb, implied = seen["found"], seen["pb"], seen["implied"]
+    assert np.all(found.sets[:, :, 0] == found.sets[:1, :, 0])
+    src = found.sets[0, :, 0]
+    cands = seen["choice"].evaluated
+    assert any(not c.from_landmarks for c in cands)
+    for c in cands:
+        images = ch.coarse_images(pb, c, src)[src]
+        want = pb.energies(np.stack([src, images], axis=1)[None], found.sample, None)[0]
+        assert implied(c) == pytest.approx(float(want), rel=1e-12)
+        assert np.isfinite(want)
+
+
 def test_reorient_turns_a_folded_half_back(figure_pair, figure_source, figure_target):
     """The pool's last repair (:func:`hkmatch.choice._reorient`): orientation-aware
     refinement from the whole initial map, kept only when it scores better."""

@@ -58,7 +58,7 @@ orientation and curvature tests.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import scipy.sparse as sp
@@ -715,25 +715,36 @@ def _to_front(
 
 
 def _contest(
-    pb: Problem, orient: OrientationTest, ranked: list[Candidate], qual: np.ndarray
+    pb: Problem,
+    orient: OrientationTest,
+    ranked: list[Candidate],
+    qual: np.ndarray,
+    implied: Callable[[Candidate], float] | None = None,
 ) -> tuple[list[Candidate], np.ndarray]:
     """The winner ``ranked[0]`` replaced by a contender that energy and distortion prefer.
 
     Contenders: landmark candidates within ``CONTESTED`` of the best curvature score
-    whose landmark energy is below the winner's (which must be a landmark candidate
-    too: the descriptor candidate has no energy); the one of lowest geodesic distortion
-    takes first place when that is below the winner's.  Distortions are measured only
-    when there is a contender, for it and the winner (and kept from a near-tie).
+    whose landmark energy is below the winner's; the one of lowest geodesic distortion
+    takes first place when that is below the winner's.  The descriptor candidate has
+    no landmarks: its energy is that of the landmarks its coarse map implies
+    (``implied(candidate)``: the search's source landmarks and their images, on the
+    search sample like the sets' energies), and without ``implied`` it is not
+    contested.  Distortions are measured only when there is a contender, for it and
+    the winner (and kept from a near-tie).
     """
     lead = ranked[0]
-    if not lead.from_landmarks:
+    if lead.from_landmarks:
+        lead_energy = lead.energy
+    elif implied is not None:
+        lead_energy = implied(lead)
+    else:
         return ranked, qual
     rival = [
         i
         for i in range(1, len(ranked))
         if ranked[i].from_landmarks
         and qual[i] <= 1.0 + CONTESTED
-        and ranked[i].energy < lead.energy
+        and ranked[i].energy < lead_energy
     ]
     if not rival:
         return ranked, qual
@@ -786,8 +797,13 @@ def choose(
     *,
     resolve_flips: bool,
     exclude_identity: bool,
+    implied: Callable[[Candidate], float] | None = None,
 ) -> Choice:
-    """Evaluate the pool and choose (see the module docs and :func:`hkmatch.match`, step 6)."""
+    """Evaluate the pool and choose (see the module docs and :func:`hkmatch.match`, step 6).
+
+    ``implied(candidate)``: the landmark energy of the descriptor candidate's coarse
+    map, by which a landmark candidate may contest its win (:func:`_contest`).
+    """
     # symmetry(): the self-map wanted is the mirror, orientation reversing
     sign = (-1 if exclude_identity else 1) if resolve_flips else 0
     excluded: list[Candidate] = []
@@ -839,7 +855,7 @@ def choose(
             _measure_distortions(pb, orient, tied)
             win = min(range(len(tied)), key=lambda i: (tied[i].distortion, i))
             ranked, qual = _to_front(ranked, qual, win)
-        ranked, qual = _contest(pb, orient, ranked, qual)
+        ranked, qual = _contest(pb, orient, ranked, qual, implied)
         if not exclude_identity:
             # the distortion's call against a lower curvature error, best curvature first
             lower = sorted((qv, i) for i, qv in enumerate(qual) if i and qv < qual[0])

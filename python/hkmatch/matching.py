@@ -38,7 +38,7 @@ from .choice import (
 from .heat import _check_ids, _check_times
 from .propagation import Problem, both_spectra, pointwise, residuals
 from .refine import OrientationTerm, read_rows, refine_map
-from .search import CANDIDATE_DTYPE, search, solution_dtype
+from .search import CANDIDATE_DTYPE, Search, search, solution_dtype
 from .shape import InputError, Shape, as_shape
 
 __all__ = ["Match", "MatchOptions", "match", "symmetry"]
@@ -434,6 +434,7 @@ def _match(
                 orient,
                 resolve_flips=opt.resolve_flips,
                 exclude_identity=opt.exclude_identity,
+                implied=lambda c: _implied_energy(pb, found, c, threads),
             )
         scores = np.full(len(found.sets), np.nan)
         for c in ch.evaluated:
@@ -586,6 +587,18 @@ def _kept_oriented(
         src, tgt, initial, opt, orient.oriented(best.refined, sign), best.term
     )
     return again if sign * orient.score(again[orient.query]) > got else refined
+
+
+def _implied_energy(pb: Problem, found: Search, c: Candidate, threads: int | None) -> float:
+    """The landmark energy of pool candidate ``c``'s coarse map (the descriptor candidate's).
+
+    Of the search's source landmarks (the lowest-energy set's; every set has the same
+    ones) and their images under the map the choice judged, on the search sample:
+    comparable with the energies of the sets.
+    """
+    lm = found.sets[found.rank[0]]
+    coarse = coarse_images(pb, c, lm[:, 0])
+    return _implied(pb, lm, coarse, found.sample, threads)[1]
 
 
 def _implied(
