@@ -362,7 +362,9 @@ def test_the_candidates_the_distortion_overruled_are_kept_best_curvature_first(m
     pb = SimpleNamespace(tgt=SimpleNamespace(V_normalized=V))
 
     def cand(index, curvature, distortion):
-        c = ch.Candidate(index, np.eye(2), np.roll(np.arange(n), 5 * index))
+        image = np.arange(n)
+        image[:8] = np.roll(image[:8], index)  # each a different swapped part
+        c = ch.Candidate(index, np.eye(2), image)
         c.first_orientation = c.orientation = 0.9
         c.curvature_error, c._d = curvature, distortion
         return c
@@ -384,6 +386,69 @@ def test_the_candidates_the_distortion_overruled_are_kept_best_curvature_first(m
         )
         assert got.best is pool[best]
         assert [c.index for c in got.overruled] == overruled
+
+
+def test_the_distortion_does_not_judge_a_map_that_differs_on_most_of_the_body(monkeypatch):
+    """A front/back-turned body keeps the distances: a candidate whose map differs from
+    the curvature's choice on more than ``SWAPPED_PART`` of the points takes part
+    neither in a near-tie nor in a contested call, however low its distortion."""
+    from types import SimpleNamespace
+
+    import hkmatch.choice as ch
+
+    n = 40
+    orient = SimpleNamespace(query=np.arange(n))
+    V = np.random.default_rng(0).standard_normal((n, 3)) * 10  # points far apart
+    pb = SimpleNamespace(tgt=SimpleNamespace(V_normalized=V))
+    turned = np.roll(np.arange(n), 5)  # every image elsewhere
+    part = np.arange(n)
+    part[:8] = np.roll(part[:8], 1)  # a fifth of them
+    measured = []
+
+    def measure(pb_, orient_, cands):
+        measured.extend(c.index for c in cands)
+        for c in cands:
+            c.distortion = c._d
+
+    def run(*cands, energies):
+        pool = []
+        for index, (image, curvature, distortion) in enumerate(cands):
+            c = ch.Candidate(index, np.eye(2), image)
+            c.first_orientation = c.orientation = 0.9
+            c.curvature_error, c._d = curvature, distortion
+            pool.append(c)
+        monkeypatch.setattr(ch, "evaluate_pool", lambda *a, **k: pool)
+        measured.clear()
+        got = ch.choose(
+            pb,
+            None,
+            np.asarray(energies, dtype=float),
+            list(range(len(pool))),
+            orient,
+            resolve_flips=True,
+            exclude_identity=False,
+        )
+        return got, pool
+
+    monkeypatch.setattr(ch, "_measure_distortions", measure)
+    monkeypatch.setattr(ch, "orientation_term", lambda *a, **k: None)
+    right = np.arange(n)
+    assert not ch._swapped_part(
+        pb, orient, ch.Candidate(0, None, turned), ch.Candidate(1, None, right)
+    )
+    assert ch._swapped_part(pb, orient, ch.Candidate(0, None, part), ch.Candidate(1, None, right))
+    # a near-tie: the turned body is left out, the swapped part is judged
+    got, pool = run(
+        (right, 0.297, 0.05), (turned, 0.300, 0.01), (part, 0.301, 0.03), energies=[1, 1, 1]
+    )
+    assert got.best is pool[2] and sorted(measured) == [0, 2]
+    got, pool = run((right, 0.297, 0.05), (turned, 0.300, 0.01), energies=[1, 1])
+    assert got.best is pool[0] and measured == [] and got.overruled == []
+    # contested (4 % behind, lower energy and distortion): only a swapped part
+    got, pool = run((right, 0.288, 0.05), (turned, 0.300, 0.01), energies=[1.0, 0.9])
+    assert got.best is pool[0] and measured == []
+    got, pool = run((right, 0.288, 0.05), (part, 0.300, 0.01), energies=[1.0, 0.9])
+    assert got.best is pool[1] and sorted(measured) == [0, 1]
 
 
 def test_geodesic_distortion_against_dijkstra(figure_source, figure_permuted):
@@ -416,11 +481,15 @@ def test_a_near_tie_is_decided_by_the_geodesic_distortion(
     import hkmatch.choice as ch
 
     S, (T, truth) = figure_source, figure_permuted
-    # the figure mirrored across a plane: clearly a different solution, and a bent one,
-    # so the mirror does not keep its distances
-    mirrored = truth[mirror_ids(S.V, 1)]
+    # a third of the figure mirrored across a plane: a swapped part of a bent figure,
+    # so its distances to the rest change
+    part = S.V[:, 1] > np.quantile(S.V[:, 1], 2 / 3)
+    mirrored = np.where(part, truth[mirror_ids(S.V, 1)], truth)
     pb = SimpleNamespace(src=S, tgt=T)
     orient = SimpleNamespace(query=np.arange(0, S.n_vertices, 11))
+    assert ch._swapped_part(
+        pb, orient, *(ch.Candidate(i, np.eye(2), m) for i, m in enumerate((mirrored, truth)))
+    )
 
     def cand(index, curvature, image):
         c = ch.Candidate(index, np.eye(2), image)
@@ -443,7 +512,10 @@ def test_a_near_tie_is_decided_by_the_geodesic_distortion(
             exclude_identity=False,
         )
         assert (got.best is right) is right_wins
-        assert got.runner_up_ratio == pytest.approx(0.300 / wrong_curvature)
+        if right_wins:
+            assert got.runner_up_ratio == pytest.approx(0.300 / wrong_curvature)
+        else:  # the curvature's own call, and a swapped part is no clearly different map
+            assert np.isnan(got.runner_up_ratio)
         # the distortion overruled the lower curvature error: left for the rescue
         assert got.overruled == ([wrong] if right_wins else [])
         if right_wins:

@@ -15,11 +15,14 @@ kernel at the resolved scales does not see:
 - for candidates whose curvature errors lie within ``NEAR_TIE`` of the best, the
   geodesic distortion (:func:`geodesic_distortion`): a swapped arm or pair of legs
   carries curvature almost as well as the right map, but not the distances between
-  the part and the rest of the body;
+  the part and the rest of the body.  Only a map that differs from the best on a
+  part of the body (``SWAPPED_PART``) is judged so: a front/back-turned body keeps
+  the distances as well as the right map;
 - up to ``CONTESTED`` behind the best curvature, a landmark candidate with both a
   lower landmark energy and a lower geodesic distortion than the winner takes its
-  place (:func:`_contest`): at another resolution the coarse maps' noise puts a
-  swapped arm 3 % ahead in curvature, and two signals that agree overrule it.
+  place (:func:`_contest`; a swapped part again): at another resolution the coarse
+  maps' noise puts a swapped arm 3 % ahead in curvature, and two signals that agree
+  overrule it.
 
 A candidate whose orientation score falls below the bar the choice sets (a
 fraction ``ORIENTATION_BAR`` of the pool's best) is often right but for one region
@@ -117,6 +120,14 @@ CURVATURE_SAMPLES = 8192
 NEAR_TIE = 0.03
 #: points of the orientation test among which the geodesic distortion is measured
 DISTORTION_POINTS = 64
+#: the geodesic distortion may prefer to the curvature's choice only a candidate whose
+#: map differs from it (images more than ``DIFFERENT_SOLUTION`` apart) on at most this
+#: fraction of the orientation test's points: a swapped part.  A map that differs on
+#: most of the body is a front/back-turned body, which keeps the distances as well as
+#: the right map (measured: the distortion's right calls on the four sets differ from
+#: the curvature's choice on at most 0.33 of the points, the turned bodies it picked
+#: on SCAPE with small holes on 0.95)
+SWAPPED_PART = 0.5
 #: a landmark candidate up to this fraction behind the winner in curvature error (twice
 #: the coarse maps' noise, ``NEAR_TIE``) takes its place when the two other signals
 #: both prefer it: a lower landmark energy (the heat kernel's own criterion) and a lower
@@ -706,6 +717,18 @@ def _measure_distortions(pb: Problem, orient: OrientationTest, cands: list[Candi
             c.distortion = d
 
 
+def _swapped_part(pb: Problem, orient: OrientationTest, c: Candidate, lead: Candidate) -> bool:
+    """Whether ``c``'s map differs from ``lead``'s on a part of the body, not on most of it.
+
+    At most ``SWAPPED_PART`` of the orientation test's points have images more than
+    ``DIFFERENT_SOLUTION`` apart (in units of sqrt(target area)).
+    """
+    Vt = pb.tgt.V_normalized
+    gap = Vt[c.refined[orient.query]] - Vt[lead.refined[orient.query]]
+    apart = np.linalg.norm(gap, axis=1) > DIFFERENT_SOLUTION
+    return bool(np.mean(apart) <= SWAPPED_PART)
+
+
 def _to_front(
     ranked: list[Candidate], qual: np.ndarray, i: int
 ) -> tuple[list[Candidate], np.ndarray]:
@@ -724,7 +747,8 @@ def _contest(
     """The winner ``ranked[0]`` replaced by a contender that energy and distortion prefer.
 
     Contenders: landmark candidates within ``CONTESTED`` of the best curvature score
-    whose landmark energy is below the winner's; the one of lowest geodesic distortion
+    whose landmark energy is below the winner's and whose map differs from the
+    winner's on a part of the body (:func:`_swapped_part`); the one of lowest geodesic distortion
     takes first place when that is below the winner's.  The descriptor candidate has
     no landmarks: its energy is that of the landmarks its coarse map implies
     (``implied(candidate)``: the search's source landmarks and their images, on the
@@ -745,6 +769,7 @@ def _contest(
         if ranked[i].from_landmarks
         and qual[i] <= 1.0 + CONTESTED
         and ranked[i].energy < lead_energy
+        and _swapped_part(pb, orient, ranked[i], lead)
     ]
     if not rival:
         return ranked, qual
@@ -848,12 +873,18 @@ def choose(
         order_q = np.lexsort((np.arange(len(agree)), e_agree, q))
         ranked = [agree[i] for i in order_q]
         qual = q[order_q]
-        # a near-tie in curvature: the candidate that keeps the distances wins it (the
-        # tied candidates lead ``ranked``, which is in order of ``qual``)
-        tied = [c for c, qv in zip(ranked, qual) if qv <= 1.0 + NEAR_TIE]
+        # a near-tie in curvature: the candidate that keeps the distances wins it, among
+        # the maps that differ from the curvature's choice on a part of the body (the
+        # distortion does not see a front/back-turned one); ``ranked`` is in order of
+        # ``qual``, so the tied candidates lead it
+        tied = [
+            i
+            for i, qv in enumerate(qual)
+            if qv <= 1.0 + NEAR_TIE and (i == 0 or _swapped_part(pb, orient, ranked[i], ranked[0]))
+        ]
         if len(tied) > 1:
-            _measure_distortions(pb, orient, tied)
-            win = min(range(len(tied)), key=lambda i: (tied[i].distortion, i))
+            _measure_distortions(pb, orient, [ranked[i] for i in tied])
+            win = min(tied, key=lambda i: (ranked[i].distortion, i))
             ranked, qual = _to_front(ranked, qual, win)
         ranked, qual = _contest(pb, orient, ranked, qual, implied)
         if not exclude_identity:
