@@ -123,11 +123,12 @@ DISTORTION_POINTS = 64
 #: the geodesic distortion may prefer to the curvature's choice only a candidate whose
 #: map differs from it (images more than ``DIFFERENT_SOLUTION`` apart) on at most this
 #: fraction of the orientation test's points: a swapped part.  A map that differs on
-#: most of the body is a front/back-turned body, which keeps the distances as well as
-#: the right map (measured: the distortion's right calls on the four sets differ from
-#: the curvature's choice on at most 0.33 of the points, the turned bodies it picked
-#: on SCAPE with small holes on 0.95)
-SWAPPED_PART = 0.5
+#: nearly all of the body is a front/back-turned body, which keeps the distances as
+#: well as the right map (measured: the distortion's right calls on the four sets
+#: differ from the curvature's choice on at most 0.33 of the points, an arm swap's
+#: coarse map at 4x subdivision on 0.54; the turned bodies it picked on SCAPE with
+#: small holes on 0.92-0.97)
+SWAPPED_PART = 0.75
 #: a landmark candidate up to this fraction behind the winner in curvature error (twice
 #: the coarse maps' noise, ``NEAR_TIE``) takes its place when the two other signals
 #: both prefer it: a lower landmark energy (the heat kernel's own criterion) and a lower
