@@ -718,15 +718,24 @@ def _measure_distortions(pb: Problem, orient: OrientationTest, cands: list[Candi
             c.distortion = d
 
 
+def _image_gaps(pb: Problem, orient: OrientationTest, a: Candidate, b: Candidate) -> np.ndarray:
+    """How far apart the coarse maps of ``a`` and ``b`` put each orientation-test point.
+
+    Euclidean distances between the two images on the area-normalised target (in units
+    of sqrt(target area)), one per point of ``orient.query``.
+    """
+    Vt = pb.tgt.V_normalized
+    gap = Vt[a.refined[orient.query]] - Vt[b.refined[orient.query]]
+    return np.linalg.norm(gap, axis=1)
+
+
 def _swapped_part(pb: Problem, orient: OrientationTest, c: Candidate, lead: Candidate) -> bool:
     """Whether ``c``'s map differs from ``lead``'s on a part of the body, not on most of it.
 
     At most ``SWAPPED_PART`` of the orientation test's points have images more than
-    ``DIFFERENT_SOLUTION`` apart (in units of sqrt(target area)).
+    ``DIFFERENT_SOLUTION`` apart (:func:`_image_gaps`).
     """
-    Vt = pb.tgt.V_normalized
-    gap = Vt[c.refined[orient.query]] - Vt[lead.refined[orient.query]]
-    apart = np.linalg.norm(gap, axis=1) > DIFFERENT_SOLUTION
+    apart = _image_gaps(pb, orient, c, lead) > DIFFERENT_SOLUTION
     return bool(np.mean(apart) <= SWAPPED_PART)
 
 
@@ -905,7 +914,6 @@ def choose(
     best = ranked[0]
     # runner-up: the best-scored candidate whose map is clearly different; after a
     # near-tie the ratio of the two curvature errors (>= 1 whichever won)
-    Vt = pb.tgt.V_normalized
     ratio = float("nan")
     if resolve_flips and qual[0] > qual.min():
         # the distortion overruled the curvature (a near-tie or a contested call): the
@@ -914,9 +922,7 @@ def choose(
         ratio = float(qual[0] / qual.min())
     else:
         for c, qv in zip(ranked[1:], qual[1:]):
-            gap = Vt[c.refined[orient.query]] - Vt[best.refined[orient.query]]
-            sep = float(np.linalg.norm(gap, axis=1).mean())
-            if sep > DIFFERENT_SOLUTION:
+            if float(_image_gaps(pb, orient, c, best).mean()) > DIFFERENT_SOLUTION:
                 lo, hi = sorted((float(qual[0]), float(qv)))
                 ratio = hi / lo if lo > 0 else float("nan")
                 break

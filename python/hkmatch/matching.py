@@ -502,7 +502,7 @@ def _match(
     )
 
 
-def _chosen(found: Any, best: Any) -> tuple[np.ndarray, float, str, np.ndarray | None]:
+def _chosen(found: Search, best: Candidate) -> tuple[np.ndarray, float, str, np.ndarray | None]:
     """Landmarks, energy, origin and search sample of the candidate ``best`` of a search.
 
     The landmark-free candidate has its landmarks implied once the map is known (from
