@@ -2,13 +2,15 @@
 
     python benchmarks/bench_holes.py scape [--every 10] [--limit N] [--holes 4] [--radius 0.03]
     python benchmarks/bench_holes.py faust_r --every 3
+    python benchmarks/bench_holes.py scape --pair mesh030:mesh049
 
 Held-out benchmark humans (the Princeton TOSCA humans) come with a few small holes;
 the sets here have none (SCAPE, faust_r) or few (TOSCA). Every pair of the dataset
 (every K-th) is matched by ``hkmatch.match`` with its defaults twice in the same run:
 on the meshes as given (the baseline) and on copies of both with ``--holes`` holes
 each, every hole the faces whose centroid lies within ``--radius`` sqrt(area) of a
-random vertex (seeded per pair, independently on the two shapes). The vertices of
+random vertex (seeded by the pair's position in the list of pairs run, independently on
+the two shapes; ``--pair`` runs the given pairs). The vertices of
 the removed faces stay in the mesh, unreferenced, so the ids and the benchmark's
 ground truth are unchanged; hkmatch maps them to -1.
 
@@ -30,11 +32,10 @@ from pathlib import Path
 import hkmatch
 import numpy as np
 from hkmatch.evaluate import score
-from hkmatch.groundtruth import load_benchmark
 from hkmatch.shape import Shape
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _machine import DATA, cpu_model, timed_match  # noqa: E402
+from _machine import add_pair_options, cpu_model, selected_pairs, timed_match  # noqa: E402
 
 #: evaluated points per pair
 POINTS = 1024
@@ -57,16 +58,13 @@ def punched(shape: Shape, holes: int, radius: float, seed: int) -> Shape:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("dataset", help="folder name under $HKMATCH_DATA (e.g. scape, faust_r)")
-    ap.add_argument("--every", type=int, default=10, help="every K-th pair (default 10)")
-    ap.add_argument("--limit", type=int, help="at most N pairs")
+    add_pair_options(ap, every=10)
     ap.add_argument("--holes", type=int, default=4, help="holes per shape (default 4)")
     ap.add_argument(
         "--radius", type=float, default=0.03, help="hole radius in sqrt(area) (default 0.03)"
     )
     a = ap.parse_args()
-    b = load_benchmark(DATA / a.dataset)
-    pairs = b.pairs[:: a.every][: a.limit]
+    b, pairs = selected_pairs(ap, a)
     whole: dict[str, Shape] = {}
 
     def get(name: str) -> Shape:
