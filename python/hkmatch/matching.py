@@ -153,7 +153,9 @@ class MatchOptions:
     n_sample : int
         Source vertices the energies of the search are summed over.
     n_pool : int
-        Lowest-energy landmark sets that the flip and part-swap choice compares.
+        Lowest-energy landmark sets that the flip and part-swap choice compares
+        (with, for each landmark of the lowest set, the lowest set that sends it
+        elsewhere when none of them does).
     max_features : int
         Feature points per shape (strongest first).
     resolve_flips : bool
@@ -313,7 +315,9 @@ def match(
        landmarks; the best 64 are scored with the heat-kernel-map energy ``E``
        of all their landmarks on the sample (the ``solutions`` table).
     6. Flip and part-swap choice (:mod:`hkmatch.choice`): the ``n_pool``
-       distinct sets of lowest ``E`` each give an orientation-aware functional
+       distinct sets of lowest ``E``, and for each landmark of the lowest set the
+       lowest-``E`` set that sends it elsewhere (:meth:`hkmatch.search.Search.pool`),
+       each give an orientation-aware functional
        map (:func:`hkmatch.fmap.fit`: the heat kernels of the landmarks as
        descriptors, commutativity with the Laplacians and with the orientation
        operators ``g ↦ ⟨n × ∇f, ∇g⟩``); one more, landmark-free, candidate is the

@@ -57,16 +57,37 @@ class Search:
     sample: np.ndarray
 
     def pool(self, n: int) -> list[int]:
-        """The ``n`` lowest-energy distinct sets (as indices into ``sets``)."""
+        """The sets the choice judges (indices into ``sets``), lowest energy first.
+
+        The ``n`` lowest-energy distinct sets, then, for each landmark of the best set,
+        the lowest-energy set that maps it elsewhere, when that set is not among them.
+        The energy alone can fill the pool with the combinations of one ambiguous pair
+        (two feet, each to either foot) and never try another image of a landmark
+        further down (SCAPE mesh009 -> mesh070: the four lowest sets all send the
+        same hand to the other hand; the right set is the fifth by energy).
+        """
         out: list[int] = []
         seen: set[tuple] = set()
-        for r in self.rank.tolist():
+
+        def add(r: int) -> None:
             key = tuple(sorted(map(tuple, self.sets[r].tolist())))
             if key not in seen:
                 seen.add(key)
                 out.append(r)
+
+        order = self.rank.tolist()
+        for r in order:
             if len(out) >= n:
                 break
+            add(r)
+        if not out:
+            return out
+        # every set has the same source landmarks, in the same order
+        first = self.sets[out[0]]
+        for i in range(first.shape[0]):
+            other = next((r for r in order if self.sets[r][i, 1] != first[i, 1]), None)
+            if other is not None:
+                add(other)
         return out
 
     def solutions(self, orientation: np.ndarray) -> np.ndarray:
