@@ -583,6 +583,54 @@ def test_a_contested_call_needs_the_energy_and_the_distortion(
     assert wrong.distortion > right.distortion
 
 
+def test_a_contest_needs_a_distortion_lower_by_more_than_its_window(
+    monkeypatch, figure_source, figure_permuted
+):
+    """The contender's geodesic distortion must be below the winner's by more than
+    CONTESTED: two coarse maps of one solution differ by a few per cent in it, and a
+    part swap the energy prefers (TOSCA horse6 -> horse14 at 4x subdivision: 1.0 %
+    lower) must not overrule the curvature on that."""
+    from types import SimpleNamespace
+
+    import hkmatch.choice as ch
+
+    S, (T, truth) = figure_source, figure_permuted
+    folded, _ = folded_map(S.V, truth, 1)
+    pb = SimpleNamespace(src=S, tgt=T)
+    orient = SimpleNamespace(query=np.arange(0, S.n_vertices, 11))
+    lead_distortion = 0.03
+
+    def run(contender_distortion):
+        lead, rival = ch.Candidate(0, np.eye(2), folded), ch.Candidate(1, np.eye(2), truth)
+        lead.curvature_error, rival.curvature_error = 0.288, 0.300
+        for c in (lead, rival):
+            c.first_orientation = c.orientation = 0.95
+        given = {0: lead_distortion, 1: contender_distortion}
+
+        def measure(pb, orient, cands):
+            for c in cands:
+                c.distortion = given[c.index]
+
+        monkeypatch.setattr(ch, "evaluate_pool", lambda *a, **k: [lead, rival])
+        monkeypatch.setattr(ch, "orientation_term", lambda *a, **k: None)
+        monkeypatch.setattr(ch, "_measure_distortions", measure)
+        got = ch.choose(
+            pb,
+            None,
+            np.array([1.0, 0.9]),
+            [0, 1],
+            orient,
+            resolve_flips=True,
+            exclude_identity=False,
+        )
+        return got.best is rival
+
+    edge = lead_distortion / (1.0 + ch.CONTESTED)
+    assert run(0.99 * edge)
+    assert not run(1.01 * edge)
+    assert not run(0.99 * lead_distortion)  # lower, but within the window
+
+
 def test_a_descriptor_winner_is_contested_with_the_energy_its_map_implies(
     monkeypatch, figure_source, figure_permuted
 ):

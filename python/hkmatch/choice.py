@@ -135,7 +135,9 @@ SWAPPED_PART = 0.75
 #: geodesic distortion.  A swapped arm passes the curvature test a few per cent better
 #: than the right map at one resolution and a few per cent worse at the next; a
 #: front/back-turned body keeps the distances as well as the right map but not the
-#: heat kernel's energy, so neither signal alone may overrule the curvature here
+#: heat kernel's energy, so neither signal alone may overrule the curvature here.  The
+#: contender's distortion must also be lower by more than this fraction: coarse maps
+#: that refine to one map differ by up to about 6 % in it
 CONTESTED = 2 * NEAR_TIE
 #: a candidate the orientation bar left out replaces the winner when its fully refined
 #: map reaches the bar and carries the curvature better than the winner's refined map by
@@ -759,8 +761,11 @@ def _contest(
     Contenders: landmark candidates within ``CONTESTED`` of the best curvature score
     whose landmark energy is below the winner's and whose map differs from the
     winner's on a part of the body (:func:`_swapped_part`); the one of lowest geodesic distortion
-    takes first place when that is below the winner's.  The descriptor candidate has
-    no landmarks: its energy is that of the landmarks its coarse map implies
+    takes first place when that is below the winner's by more than ``CONTESTED`` (two
+    coarse maps of one solution differ by a few per cent in it: TOSCA horse6 -> horse14
+    at 4x subdivision, a part swap the energy prefers, 1.0 % below the right map).  The
+    descriptor candidate has no landmarks: its energy is that of the landmarks its
+    coarse map implies
     (``implied(candidate)``: the search's source landmarks and their images, on the
     search sample like the sets' energies), and without ``implied`` it is not
     contested.  Distortions are measured only when there is a contender, for it and
@@ -785,7 +790,7 @@ def _contest(
         return ranked, qual
     _measure_distortions(pb, orient, [lead] + [ranked[i] for i in rival])
     win = min(rival, key=lambda i: (ranked[i].distortion, i))
-    if not ranked[win].distortion < lead.distortion:
+    if not (1.0 + CONTESTED) * ranked[win].distortion < lead.distortion:
         return ranked, qual
     return _to_front(ranked, qual, win)
 
