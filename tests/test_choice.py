@@ -388,6 +388,43 @@ def test_the_candidates_the_distortion_overruled_are_kept_best_curvature_first(m
         assert [c.index for c in got.overruled] == overruled
 
 
+def test_a_descriptor_winner_leaves_the_best_landmark_candidate_as_its_rival(monkeypatch):
+    """``Choice.rival``: when the landmark-free candidate wins, the landmark candidate
+    above the bar with the lowest curvature error (not one below the bar, nor a
+    reversing one); empty when a landmark set wins."""
+    from types import SimpleNamespace
+
+    import hkmatch.choice as ch
+
+    n = 40
+    orient = SimpleNamespace(query=np.arange(n))
+    V = np.random.default_rng(0).standard_normal((n, 3))
+    pb = SimpleNamespace(tgt=SimpleNamespace(V_normalized=V))
+
+    def cand(index, first, curvature):
+        c = ch.Candidate(index, np.eye(2), np.roll(np.arange(n), 5 * index + 5))
+        c.first_orientation = c.orientation = first
+        c.curvature_error = curvature
+        return c
+
+    monkeypatch.setattr(ch, "orientation_term", lambda *a, **k: None)
+    for desc_curvature, rival in ((0.30, [1]), (0.60, [])):
+        desc = cand(-1, 0.9, desc_curvature)
+        pool = [
+            cand(0, 0.5, 0.36),  # below the bar (0.63): not a rival
+            cand(1, 0.9, 0.45),
+            cand(2, 0.8, 0.50),
+            cand(3, -0.9, 0.31),  # reversing
+            desc,
+        ]
+        monkeypatch.setattr(ch, "evaluate_pool", lambda *a, pool=pool, **k: pool)
+        got = ch.choose(
+            pb, None, np.ones(4), [0, 1, 2, 3], orient, resolve_flips=True, exclude_identity=False
+        )
+        assert (got.best is desc) is (desc_curvature == 0.30)
+        assert [c.index for c in got.rival] == rival
+
+
 def test_the_distortion_does_not_judge_a_map_that_differs_on_most_of_the_body(monkeypatch):
     """A front/back-turned body keeps the distances: a candidate whose map differs from
     the curvature's choice on more than ``SWAPPED_PART`` of the points takes part
@@ -986,6 +1023,15 @@ def test_rescue_takes_an_excluded_candidate_whose_refined_map_wins(
     calls.clear()
     assert ch.rescue(pb, both, orient, folded, refine([truth, truth]))[0] is others[1]
     assert calls == [others[1], others[0]]
+    # the rival of a landmark-free winner is tried the same way, last
+    riv = dataclasses.replace(got, excluded=others[1:], rival=others[:1])
+    calls.clear()
+    assert ch.rescue(pb, riv, orient, folded, refine([truth, truth]))[0] is others[1]
+    assert calls == [others[1], others[0]]
+    riv = dataclasses.replace(got, excluded=[], rival=others[:1])
+    c, fm, _ = ch.rescue(pb, riv, orient, folded, refine([truth]))
+    assert c is others[0] and fm is truth
+    assert ch.rescue(pb, riv, orient, truth, refine([truth])) is None
     two = dataclasses.replace(got, excluded=others)
     assert ch.rescue(pb, two, orient, folded, refine([truth, truth]))[0] is others[0]
     worse = np.where(np.arange(len(truth)) % 7 == 0, truth[::-1], truth)

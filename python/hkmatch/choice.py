@@ -826,6 +826,9 @@ class Choice:
     #: the geodesic distortion overruled (a near-tie or a contested call); blind to a
     #: front/back-turned body, it is checked on the refined maps (:func:`rescue`)
     overruled: list[Candidate] = field(default_factory=list)
+    #: when the landmark-free candidate won: the landmark candidate above the bar with the
+    #: lowest curvature error (:func:`rescue` compares it refined); else empty
+    rival: list[Candidate] = field(default_factory=list)
 
 
 def choose(
@@ -848,6 +851,7 @@ def choose(
     sign = (-1 if exclude_identity else 1) if resolve_flips else 0
     excluded: list[Candidate] = []
     overruled: list[Candidate] = []
+    rival: list[Candidate] = []
     top = 0.0
     # the landmark-free candidate needs the orientation term (it has no energy to
     # rank by) and is left out of symmetry(), whose self-map it would not find
@@ -913,6 +917,18 @@ def choose(
                 for c in evaluated
                 if c not in agree and sign * c.orientation > max(0.0, sign * c.first_orientation)
             ]
+            if not ranked[0].from_landmarks:
+                # the landmark-free winner's coarse map is the coarsest of the pool: the
+                # best landmark candidate above the bar is compared with it refined too
+                above = [
+                    c
+                    for c in evaluated
+                    if c.from_landmarks
+                    and sign * c.orientation > 0
+                    and sign * c.orientation >= ORIENTATION_BAR * top
+                    and c not in overruled
+                ]
+                rival = sorted(above, key=lambda c: (c.curvature_error, c.index))[:1]
     else:
         ranked = sorted(evaluated, key=lambda c: (c.energy, c.index))
         qual = np.array([c.energy for c in ranked])
@@ -939,6 +955,7 @@ def choose(
         excluded=excluded,
         bar=ORIENTATION_BAR * top,
         overruled=overruled,
+        rival=rival,
     )
 
 
@@ -954,19 +971,22 @@ def rescue(
     from the right one (both keep the distances; SCAPE mesh030 -> mesh049 with four
     small holes in each shape: the right set's coarse map is 0.6 % ahead in curvature
     and 70 % behind in distortion, its refined map 20 % ahead in curvature).  Every
-    candidate of ``ch.excluded``, then of ``ch.overruled``, is refined
+    candidate of ``ch.excluded``, then of ``ch.overruled``, then ``ch.rival`` (the best
+    landmark candidate when the landmark-free one won: its coarse map, the pool's
+    coarsest, can lead in curvature while the set's refined map carries it 18-20 %
+    better, TOSCA dog8 -> dog5, tosca_r dog6 -> dog8), is refined
     (``refine(candidate)`` gives its final map); one whose refined map reaches the bar
     (``ch.bar``) and carries the curvature better than ``winner_map`` (the winner's
     final map) by more than ``RESCUE_MARGIN`` takes its place, the best of them if
     several.  Returns the candidate, its refined map and the ratio of the two
     curvature errors (> 1), or None.
     """
-    if not ch.excluded and not ch.overruled:
+    if not ch.excluded and not ch.overruled and not ch.rival:
         return None
     curv = CurvatureTest(pb.src, pb.tgt, pb.ss)  # the choice's (its curvatures are cached)
     base = curv.score(winner_map)
     found: tuple[Candidate, np.ndarray, float] | None = None
-    for c in ch.excluded + ch.overruled:
+    for c in ch.excluded + ch.overruled + ch.rival:
         fm = refine(c)
         if ch.sign * orient.score(fm[orient.query]) < ch.bar:
             continue
