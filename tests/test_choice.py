@@ -313,6 +313,25 @@ def test_a_repair_cannot_raise_the_bar(monkeypatch):
     assert got.best is repaired
 
 
+def _choose_from(monkeypatch, pb, orient, pool, energies):
+    """``choice.choose`` on the candidates ``pool`` as step 6's evaluated pool (orientation
+    preserving, not a self-map), the landmark sets' ``energies`` given."""
+    import hkmatch.choice as ch
+
+    energies = np.asarray(energies, dtype=float)
+    monkeypatch.setattr(ch, "evaluate_pool", lambda *a, **k: pool)
+    monkeypatch.setattr(ch, "orientation_term", lambda *a, **k: None)
+    return ch.choose(
+        pb,
+        None,
+        energies,
+        list(range(len(energies))),
+        orient,
+        resolve_flips=True,
+        exclude_identity=False,
+    )
+
+
 def test_only_a_repaired_candidate_below_the_bar_is_left_for_the_rescue(monkeypatch):
     """``Choice.excluded``: below the bar, but raised by a repair (a right map with a
     region still turned over); not one no repair moved, nor a reversing one."""
@@ -407,7 +426,6 @@ def test_a_descriptor_winner_leaves_the_best_landmark_candidate_as_its_rival(mon
         c.curvature_error = curvature
         return c
 
-    monkeypatch.setattr(ch, "orientation_term", lambda *a, **k: None)
     for desc_curvature, rival in ((0.30, [1]), (0.60, [])):
         desc = cand(-1, 0.9, desc_curvature)
         pool = [
@@ -417,10 +435,7 @@ def test_a_descriptor_winner_leaves_the_best_landmark_candidate_as_its_rival(mon
             cand(3, -0.9, 0.31),  # reversing
             desc,
         ]
-        monkeypatch.setattr(ch, "evaluate_pool", lambda *a, pool=pool, **k: pool)
-        got = ch.choose(
-            pb, None, np.ones(4), [0, 1, 2, 3], orient, resolve_flips=True, exclude_identity=False
-        )
+        got = _choose_from(monkeypatch, pb, orient, pool, np.ones(4))
         assert (got.best is desc) is (desc_curvature == 0.30)
         assert [c.index for c in got.rival] == rival
 
@@ -536,18 +551,7 @@ def test_a_near_tie_is_decided_by_the_geodesic_distortion(
 
     for wrong_curvature, right_wins in ((0.297, True), (0.25, False)):
         right, wrong = cand(0, 0.300, truth), cand(1, wrong_curvature, mirrored)
-        pool = [wrong, right]
-        monkeypatch.setattr(ch, "evaluate_pool", lambda *a, pool=pool, **k: pool)
-        monkeypatch.setattr(ch, "orientation_term", lambda *a, **k: None)
-        got = ch.choose(
-            pb,
-            None,
-            np.array([1.0, 1.0]),
-            [0, 1],
-            orient,
-            resolve_flips=True,
-            exclude_identity=False,
-        )
+        got = _choose_from(monkeypatch, pb, orient, [wrong, right], [1.0, 1.0])
         assert (got.best is right) is right_wins
         if right_wins:
             assert got.runner_up_ratio == pytest.approx(0.300 / wrong_curvature)
@@ -586,18 +590,7 @@ def test_a_contested_call_needs_the_energy_and_the_distortion(
             c.first_orientation = c.orientation = 0.95
             c.curvature_error = curvature
             cands.append(c)
-        monkeypatch.setattr(ch, "evaluate_pool", lambda *a, **k: cands)
-        monkeypatch.setattr(ch, "orientation_term", lambda *a, **k: None)
-        got = ch.choose(
-            pb,
-            None,
-            np.asarray(energies, dtype=float),
-            [0, 1],
-            orient,
-            resolve_flips=True,
-            exclude_identity=False,
-        )
-        return got, cands
+        return _choose_from(monkeypatch, pb, orient, cands, energies), cands
 
     # the folded map leads by 4 %; the right one has the lower energy and distortion
     got, (wrong, right) = run((folded, 0.288), (truth, 0.300), [1.0, 0.9])
@@ -648,18 +641,8 @@ def test_a_contest_needs_a_distortion_lower_by_more_than_its_window(
             for c in cands:
                 c.distortion = given[c.index]
 
-        monkeypatch.setattr(ch, "evaluate_pool", lambda *a, **k: [lead, rival])
-        monkeypatch.setattr(ch, "orientation_term", lambda *a, **k: None)
         monkeypatch.setattr(ch, "_measure_distortions", measure)
-        got = ch.choose(
-            pb,
-            None,
-            np.array([1.0, 0.9]),
-            [0, 1],
-            orient,
-            resolve_flips=True,
-            exclude_identity=False,
-        )
+        got = _choose_from(monkeypatch, pb, orient, [lead, rival], [1.0, 0.9])
         return got.best is rival
 
     edge = lead_distortion / (1.0 + ch.CONTESTED)

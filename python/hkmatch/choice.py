@@ -870,11 +870,12 @@ def choose(
         # least ORIENTATION_BAR of the best agreement (part swaps score near 0); the
         # bar is set before the repairs, which raise only candidates below it
         top = max(sign * c.first_orientation for c in evaluated)
-        agree = [
+        above_bar = [
             c
             for c in evaluated
             if sign * c.orientation > 0 and sign * c.orientation >= ORIENTATION_BAR * top
-        ] or list(evaluated)
+        ]
+        agree = list(above_bar) or list(evaluated)
         # a clearly better curvature overrides a smaller orientation deficit (a coarse
         # refinement at small k leaves the right map less clean than a wrong one)
         floor = QUALITY_RESOLUTION
@@ -920,15 +921,8 @@ def choose(
             if not ranked[0].from_landmarks:
                 # the landmark-free winner's coarse map is the coarsest of the pool: the
                 # best landmark candidate above the bar is compared with it refined too
-                above = [
-                    c
-                    for c in evaluated
-                    if c.from_landmarks
-                    and sign * c.orientation > 0
-                    and sign * c.orientation >= ORIENTATION_BAR * top
-                    and c not in overruled
-                ]
-                rival = sorted(above, key=lambda c: (c.curvature_error, c.index))[:1]
+                others = [c for c in above_bar if c.from_landmarks and c not in overruled]
+                rival = sorted(others, key=lambda c: (c.curvature_error, c.index))[:1]
     else:
         ranked = sorted(evaluated, key=lambda c: (c.energy, c.index))
         qual = np.array([c.energy for c in ranked])
