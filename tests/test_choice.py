@@ -313,6 +313,55 @@ def test_a_repair_cannot_raise_the_bar(monkeypatch):
     assert got.best is repaired
 
 
+def test_second_chances_rebuild_a_mixed_map_but_leave_a_mirror(monkeypatch):
+    """The repairs go to every candidate between ``-ORIENTATION_BAR`` and
+    ``ORIENTATION_BAR`` of the pool's best score: the trusted-cell rounds while they
+    help, then the orientation term.  One below 0 goes on only while its first round
+    takes it above 0 (else it is a mirror image with a region right: no more rounds,
+    no term), and one at or below ``-ORIENTATION_BAR`` of the best gets nothing."""
+    import hkmatch.choice as ch
+
+    def cand(index, score):
+        c = ch.Candidate(index, np.eye(2), np.arange(4))
+        c.orientation = c.first_orientation = score
+        return c
+
+    scores = (0.9, 0.3, -0.1, -0.2, -0.5, -0.7, -0.5)
+    cands = [cand(i, v) for i, v in enumerate(scores)]
+    rounds: dict[int, int] = {}
+    repaired, reoriented = [], []
+
+    def repair(pb, c, initial, orient, curv, need, sign):
+        repaired.append(c.index)
+        if rounds.get(c.index, 0) > 0:
+            rounds[c.index] -= 1
+            c.orientation += sign * 0.3
+            return True
+        return False
+
+    monkeypatch.setattr(ch, "_repair", repair)
+    monkeypatch.setattr(ch, "_reorient", lambda pb, c, *a: reoriented.append(c.index))
+    monkeypatch.setattr(ch, "orientation_term", lambda *a, **k: "term")
+    # 1 below the bar (0.63) is raised once; 2 is rebuilt in two rounds across 0; 3 no
+    # round moves; 4 and 6 are raised but stay below 0; 5 is a mirror image (-0.63)
+    rounds.update({1: 1, 2: 2, 3: 0, 4: 3, 6: 1})
+    ch._second_chances(None, cands, [None] * len(cands), None, None, None, 1)
+    assert repaired == [1, 1, 2, 2, 2, 3, 4, 6]
+    assert reoriented == [1, 2]
+    assert cands[2].orientation == pytest.approx(0.5)
+    assert cands[4].orientation == pytest.approx(-0.2) and cands[5].orientation == -0.7
+    # a self-map's reversing sign: the scores count with the sign
+    for c, v in zip(cands, scores):
+        c.orientation = -v
+    rounds.clear()
+    rounds.update({2: 2})
+    repaired.clear()
+    reoriented.clear()
+    ch._second_chances(None, cands, [None] * len(cands), None, None, None, -1)
+    assert repaired == [1, 2, 2, 2, 3, 4, 6] and reoriented == [1, 2]
+    assert cands[2].orientation == pytest.approx(-0.5)
+
+
 def _choose_from(monkeypatch, pb, orient, pool, energies):
     """``choice.choose`` on the candidates ``pool`` as step 6's evaluated pool (orientation
     preserving, not a self-map), the landmark sets' ``energies`` given."""
@@ -967,6 +1016,9 @@ def test_rescue_takes_an_excluded_candidate_whose_refined_map_wins(
     pb, got, orient, _ = _spied_match(monkeypatch, figure_source, figure_target)
     curv = ch.CurvatureTest(figure_source, figure_target, pb.ss)
     assert 0 < got.bar < 1
+    # the folded "winner" below falls below the bar, where every other candidate would
+    # be tried (the next test); here the winner keeps it
+    got = dataclasses.replace(got, fallback=[])
     folded, _ = folded_map(figure_source.V, truth, 1)
     others = [c for c in got.evaluated if c is not got.best][:2]
     assert len(others) == 2
@@ -1023,6 +1075,55 @@ def test_rescue_takes_an_excluded_candidate_whose_refined_map_wins(
     assert ch.rescue(pb, two, orient, folded, refine([worse, truth]))[0] is others[1]
 
 
+def test_a_winner_whose_refined_map_falls_below_the_bar_gives_way(
+    figure_pair, figure_source, figure_target, monkeypatch
+):
+    """When the winner's own refined map scores below the bar, every other candidate
+    (``Choice.fallback``) is refined, and the lowest curvature error among those that
+    reach the bar wins without the margin; none reaching it, or no fallback, keeps the
+    winner.  The ratio is the larger error over the smaller."""
+    import dataclasses
+
+    import hkmatch.choice as ch
+
+    truth = figure_pair.truth
+    pb, got, orient, _ = _spied_match(monkeypatch, figure_source, figure_target)
+    curv = ch.CurvatureTest(figure_source, figure_target, pb.ss)
+    others = [c for c in got.evaluated if c is not got.best][:2]
+    assert len(others) == 2
+    assert got.fallback == [c for c in got.evaluated if c is not got.best]
+    folded, _ = folded_map(figure_source.V, truth, 1)
+    bar = orient.score(folded[orient.query]) + 0.01  # the folded winner falls below it
+    assert orient.score(truth[orient.query]) > bar
+    calls = []
+
+    def refine(maps):
+        def f(c):
+            calls.append(c)
+            return maps[others.index(c)]
+
+        return f
+
+    failed = dataclasses.replace(got, bar=bar, fallback=others, excluded=[], overruled=[])
+    worse = np.where(np.arange(len(truth)) % 7 == 0, truth[::-1], truth)
+    assert orient.score(worse[orient.query]) > bar and curv.score(worse) > curv.score(truth)
+    c, fm, ratio = ch.rescue(pb, failed, orient, folded, refine([worse, truth]))
+    assert c is others[1] and fm is truth and calls == others
+    lo, hi = sorted((curv.score(folded), curv.score(truth)))
+    assert ratio == pytest.approx(hi / lo) and ratio >= 1
+    # no margin: a fallback wins even where the rescue's margin would refuse it
+    monkeypatch.setattr(ch, "RESCUE_MARGIN", 0.99)
+    assert ch.rescue(pb, failed, orient, folded, refine([worse, truth]))[0] is others[1]
+    # ... but it must reach the bar
+    assert ch.rescue(pb, failed, orient, folded, refine([folded, folded])) is None
+    # a winner that keeps the bar: the fallback is not tried
+    calls.clear()
+    assert ch.rescue(pb, failed, orient, truth, refine([truth, truth])) is None and not calls
+    # without a fallback (symmetry(), or no flips resolved) the winner stays
+    alone = dataclasses.replace(failed, fallback=[])
+    assert ch.rescue(pb, alone, orient, folded, refine([])) is None
+
+
 def test_the_match_takes_a_rescued_candidate(figure_source, figure_target, monkeypatch):
     """When the rescue returns a candidate, the match reports it: its refined map, its
     landmarks and energy, and the ratio of the two curvature errors."""
@@ -1071,3 +1172,4 @@ def test_symmetry_rescues_nothing(figure_source, monkeypatch):
     monkeypatch.setattr(matching, "choose", spy_choose)
     hkmatch.symmetry(figure_source)
     assert seen and seen[0].excluded == [] and seen[0].overruled == []
+    assert seen[0].fallback == [] and seen[0].rival == []

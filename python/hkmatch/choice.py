@@ -36,9 +36,13 @@ orientation-aware refinement (:func:`_reorient`: ZoomOut whose fits on the lower
 half of the spectrum commute with the orientation operators of the shapes' wave
 kernel signatures, :class:`hkmatch.refine.OrientationTerm`), which turns a locally
 mirrored lower leg or head back where the trusted cells cannot; the better-oriented
-map is kept.  The bar stays where the unrepaired pool put it, so a repair can only
-let a candidate in, never push another out.  A winner whose map the orientation
-term made is refined with the same term in :func:`hkmatch.match`'s final step.
+map is kept.  A map that turns more of the body over than it keeps, but not most of
+it (a score between ``-ORIENTATION_BAR`` of the best and 0), gets the trusted-cell
+rounds too while the first takes it above 0: from the part it keeps oriented they
+can rebuild the rest.  The bar stays where the unrepaired pool put it, so a repair
+can only let a candidate in, never push another out.  A winner whose map the
+orientation term made is refined with the same term in :func:`hkmatch.match`'s final
+step.
 
 A coarse map can stay below the bar where the final refinement would turn its region
 back, and the geodesic distortion that decides a near-tie keeps the distances of a
@@ -49,6 +53,8 @@ lower curvature error than the winner's that the distortion overruled
 after the winner's (:func:`rescue`, called by
 :func:`hkmatch.match` in step 8): one that reaches the bar there and carries the
 curvature better than the winner's refined map by more than ``RESCUE_MARGIN`` wins.
+A winner whose own refined map falls below the bar gives way to the candidate of
+lowest refined curvature error among the others that reach it (``Choice.fallback``).
 
 Beside the landmark sets the pool holds one landmark-free candidate: the
 orientation-aware functional map that carries the shapes' wave kernel signatures
@@ -520,20 +526,46 @@ def evaluate_pool(
         c.curvature_error = curv.score(ref)
         out.append(c)
     if orientation:
-        # a candidate the choice would reject for its orientation gets a second chance:
-        # refined again from the regions where it does preserve the orientation
-        top = max(orientation * c.orientation for c in out)
-        term = None  # the orientation term, built when a candidate first needs it
-        for c, initial in zip(out, initials):
-            if 0 < orientation * c.orientation < ORIENTATION_BAR * top:
-                for _ in range(REPAIR_ROUNDS):
-                    if not _repair(pb, c, initial, orient, curv, need, orientation):
-                        break
-                if term is None:
-                    term = orientation_term(pb, orientation)
-                assert term is not None  # orientation is non-zero here
-                _reorient(pb, c, initial, orient, curv, need, term)
+        _second_chances(pb, out, initials, orient, curv, need, orientation)
     return out
+
+
+def _second_chances(
+    pb: Problem,
+    cands: list[Candidate],
+    initials: list[np.ndarray],
+    orient: OrientationTest,
+    curv: CurvatureTest,
+    need: np.ndarray,
+    sign: int,
+) -> None:
+    """The repairs of the pool's candidates that the choice would reject for orientation.
+
+    A candidate scoring below ``ORIENTATION_BAR`` of the pool's best (for ``sign``)
+    but above 0 is refined again from the regions where it does preserve the
+    orientation (:func:`_repair`, up to ``REPAIR_ROUNDS`` rounds while they help),
+    then with the orientation term (:func:`_reorient`).  One between
+    ``-ORIENTATION_BAR`` of the best and 0 turns more of the body over than it keeps,
+    but not most of it: it gets the trusted-cell rounds too, which can rebuild it from
+    the part it keeps (SCAPE mesh007 -> mesh019: -0.06 -> 0.11 -> 0.76 in two rounds,
+    the pair's right map, 0.074 -> 0.035).  When the first round does not take it
+    above 0 it is a mirror image with a region right: no more rounds, and no term.
+    """
+    top = max(sign * c.orientation for c in cands)
+    term = None  # the orientation term, built when a candidate first needs it
+    for c, initial in zip(cands, initials):
+        score = sign * c.orientation
+        if not -ORIENTATION_BAR * top < score < ORIENTATION_BAR * top:
+            continue
+        for _ in range(REPAIR_ROUNDS):
+            if not _repair(pb, c, initial, orient, curv, need, sign) or sign * c.orientation <= 0:
+                break
+        if sign * c.orientation <= 0:
+            continue  # still turns more over than it keeps: a mirror image, a region right
+        if term is None:
+            term = orientation_term(pb, sign)
+        assert term is not None  # sign is non-zero here
+        _reorient(pb, c, initial, orient, curv, need, term)
 
 
 def _coarse(
@@ -829,6 +861,9 @@ class Choice:
     #: when the landmark-free candidate won: the landmark candidate above the bar with the
     #: lowest curvature error (:func:`rescue` compares it refined); else empty
     rival: list[Candidate] = field(default_factory=list)
+    #: every other candidate evaluated, which :func:`rescue` refines when the winner's
+    #: own refined map falls below the bar; empty for symmetry()
+    fallback: list[Candidate] = field(default_factory=list)
 
 
 def choose(
@@ -852,6 +887,7 @@ def choose(
     excluded: list[Candidate] = []
     overruled: list[Candidate] = []
     rival: list[Candidate] = []
+    fallback: list[Candidate] = []
     top = 0.0
     # the landmark-free candidate needs the orientation term (it has no energy to
     # rank by) and is left out of symmetry(), whose self-map it would not find
@@ -923,6 +959,7 @@ def choose(
                 # best landmark candidate above the bar is compared with it refined too
                 others = [c for c in above_bar if c.from_landmarks and c not in overruled]
                 rival = sorted(others, key=lambda c: (c.curvature_error, c.index))[:1]
+            fallback = [c for c in evaluated if c is not ranked[0]]
     else:
         ranked = sorted(evaluated, key=lambda c: (c.energy, c.index))
         qual = np.array([c.energy for c in ranked])
@@ -950,6 +987,7 @@ def choose(
         bar=ORIENTATION_BAR * top,
         overruled=overruled,
         rival=rival,
+        fallback=fallback,
     )
 
 
@@ -974,20 +1012,30 @@ def rescue(
     final map) by more than ``RESCUE_MARGIN`` takes its place, the best of them if
     several.  Returns the candidate, its refined map and the ratio of the two
     curvature errors (> 1), or None.
+
+    A winner whose own refined map falls below the bar has lost the test it won by
+    (SCAPE mesh059 -> mesh052 with small holes: 0.53 coarse, 0.24 refined, against a bar
+    of 0.28; a part swap the fine samples turn over): then every other candidate
+    (``ch.fallback``) is refined, and the one of lowest curvature error among those
+    whose refined maps reach the bar takes its place, without the margin; the ratio is
+    then of the larger curvature error to the smaller (>= 1 whichever is the winner's).
     """
-    if not ch.excluded and not ch.overruled and not ch.rival:
+    failed = bool(ch.fallback) and ch.sign * orient.score(winner_map[orient.query]) < ch.bar
+    tries = ch.fallback if failed else ch.excluded + ch.overruled + ch.rival
+    if not tries:
         return None
     curv = CurvatureTest(pb.src, pb.tgt, pb.ss)  # the choice's (its curvatures are cached)
     base = curv.score(winner_map)
     found: tuple[Candidate, np.ndarray, float] | None = None
-    for c in ch.excluded + ch.overruled + ch.rival:
+    for c in tries:
         fm = refine(c)
         if ch.sign * orient.score(fm[orient.query]) < ch.bar:
             continue
         cu = curv.score(fm)
-        if cu < (1.0 - RESCUE_MARGIN) * base and (found is None or cu < found[2]):
+        if (failed or cu < (1.0 - RESCUE_MARGIN) * base) and (found is None or cu < found[2]):
             found = (c, fm, cu)
     if found is None:
         return None
     c, fm, cu = found
-    return c, fm, (base / cu if cu > 0 else float("inf"))
+    lo, hi = sorted((base, cu))
+    return c, fm, (hi / lo if lo > 0 else float("inf"))

@@ -360,7 +360,11 @@ def match(
        refined map reaches the bar and carries the curvature better than the
        winner's refined map by more than ``RESCUE_MARGIN`` (12 %), it takes the
        winner's place (:func:`hkmatch.choice.rescue`; ``runner_up_ratio`` is then
-       the ratio of the two refined maps' curvature errors).
+       the ratio of the two refined maps' curvature errors).  So does, when the
+       landmark-free candidate won, the best landmark candidate above the bar.
+       When the winner's own refined map falls below the bar, every other
+       candidate is refined and the lowest curvature error among those reaching
+       the bar wins, without the margin.
        ``distance`` and ``orientation`` then describe the refined map.
 
     With ``landmarks=[(p, q), ...]`` steps 3-6 are skipped and the map is
