@@ -1002,6 +1002,43 @@ def test_coarse_images_below_the_pool_samples(monkeypatch):
     np.testing.assert_array_equal(start[pb.s_ids], oracle[pb.s_ids])
 
 
+def _rescue_setup(monkeypatch, figure_pair, figure_source, figure_target):
+    """The figure pair's choice as :func:`hkmatch.choice.rescue` sees it: its problem,
+    choice, orientation and curvature tests, the true map, the map with one half folded
+    over, the same true map with every 7th image reversed (``worse``), two candidates
+    other than the winner, and ``refine(maps)``: a stand-in refinement giving each of
+    them its map of ``maps`` and recording the calls in ``calls``."""
+    from types import SimpleNamespace
+
+    import hkmatch.choice as ch
+
+    truth = figure_pair.truth
+    pb, got, orient, _ = _spied_match(monkeypatch, figure_source, figure_target)
+    others = [c for c in got.evaluated if c is not got.best][:2]
+    assert len(others) == 2
+    calls: list = []
+
+    def refine(maps):
+        def f(c):
+            calls.append(c)
+            return maps[others.index(c)]
+
+        return f
+
+    return SimpleNamespace(
+        pb=pb,
+        got=got,
+        orient=orient,
+        curv=ch.CurvatureTest(figure_source, figure_target, pb.ss),
+        truth=truth,
+        folded=folded_map(figure_source.V, truth, 1)[0],
+        worse=np.where(np.arange(len(truth)) % 7 == 0, truth[::-1], truth),
+        others=others,
+        calls=calls,
+        refine=refine,
+    )
+
+
 def test_rescue_takes_an_excluded_candidate_whose_refined_map_wins(
     figure_pair, figure_source, figure_target, monkeypatch
 ):
@@ -1012,25 +1049,13 @@ def test_rescue_takes_an_excluded_candidate_whose_refined_map_wins(
 
     import hkmatch.choice as ch
 
-    truth = figure_pair.truth
-    pb, got, orient, _ = _spied_match(monkeypatch, figure_source, figure_target)
-    curv = ch.CurvatureTest(figure_source, figure_target, pb.ss)
-    assert 0 < got.bar < 1
+    r = _rescue_setup(monkeypatch, figure_pair, figure_source, figure_target)
+    pb, orient, curv, truth, folded = r.pb, r.orient, r.curv, r.truth, r.folded
+    others, calls, refine = r.others, r.calls, r.refine
+    assert 0 < r.got.bar < 1
     # the folded "winner" below falls below the bar, where every other candidate would
     # be tried (the next test); here the winner keeps it
-    got = dataclasses.replace(got, fallback=[])
-    folded, _ = folded_map(figure_source.V, truth, 1)
-    others = [c for c in got.evaluated if c is not got.best][:2]
-    assert len(others) == 2
-    calls = []
-
-    def refine(maps):
-        def f(c):
-            calls.append(c)
-            return maps[others.index(c)]
-
-        return f
-
+    got = dataclasses.replace(r.got, fallback=[])
     none = dataclasses.replace(got, excluded=[])
     assert ch.rescue(pb, none, orient, folded, refine([truth, truth])) is None and not calls
     one = dataclasses.replace(got, excluded=others[:1])
@@ -1069,7 +1094,7 @@ def test_rescue_takes_an_excluded_candidate_whose_refined_map_wins(
     assert ch.rescue(pb, riv, orient, truth, refine([truth])) is None
     two = dataclasses.replace(got, excluded=others)
     assert ch.rescue(pb, two, orient, folded, refine([truth, truth]))[0] is others[0]
-    worse = np.where(np.arange(len(truth)) % 7 == 0, truth[::-1], truth)
+    worse = r.worse
     assert curv.score(worse) > curv.score(truth)
     assert orient.score(worse[orient.query]) >= got.bar  # both pass: the curvature decides
     assert ch.rescue(pb, two, orient, folded, refine([worse, truth]))[0] is others[1]
@@ -1086,26 +1111,13 @@ def test_a_winner_whose_refined_map_falls_below_the_bar_gives_way(
 
     import hkmatch.choice as ch
 
-    truth = figure_pair.truth
-    pb, got, orient, _ = _spied_match(monkeypatch, figure_source, figure_target)
-    curv = ch.CurvatureTest(figure_source, figure_target, pb.ss)
-    others = [c for c in got.evaluated if c is not got.best][:2]
-    assert len(others) == 2
+    r = _rescue_setup(monkeypatch, figure_pair, figure_source, figure_target)
+    pb, got, orient, curv, truth, folded = r.pb, r.got, r.orient, r.curv, r.truth, r.folded
+    others, calls, refine, worse = r.others, r.calls, r.refine, r.worse
     assert got.fallback == [c for c in got.evaluated if c is not got.best]
-    folded, _ = folded_map(figure_source.V, truth, 1)
     bar = orient.score(folded[orient.query]) + 0.01  # the folded winner falls below it
     assert orient.score(truth[orient.query]) > bar
-    calls = []
-
-    def refine(maps):
-        def f(c):
-            calls.append(c)
-            return maps[others.index(c)]
-
-        return f
-
     failed = dataclasses.replace(got, bar=bar, fallback=others, excluded=[], overruled=[])
-    worse = np.where(np.arange(len(truth)) % 7 == 0, truth[::-1], truth)
     assert orient.score(worse[orient.query]) > bar and curv.score(worse) > curv.score(truth)
     c, fm, ratio = ch.rescue(pb, failed, orient, folded, refine([worse, truth]))
     assert c is others[1] and fm is truth and calls == others
