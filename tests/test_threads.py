@@ -57,6 +57,21 @@ def test_serial_blas_is_one_thread_inside_and_restored_after_an_error(monkeypatc
     assert _blas_threads() == before
 
 
+def test_the_blas_controller_is_found_once_and_again_after_an_import(monkeypatch):
+    import sys
+    import types
+
+    first = _threads._controller()
+    with _threads.serial_blas():
+        assert _blas_threads() <= {1}
+    assert _threads._controller() is first  # kept: no walk over the libraries per call
+    monkeypatch.setitem(sys.modules, "hkmatch_test_fresh_module", types.ModuleType("fresh"))
+    again = _threads._controller()
+    assert again is not first  # a module imported since: its libraries are looked for
+    with _threads.limit(1):
+        assert _blas_threads() <= {1}
+
+
 @pytest.mark.parametrize("bad", [0, -2, 1.5, True, "2"])
 def test_limit_rejects_bad_budgets(bad):
     with pytest.raises(hkmatch.InputError, match=r"`threads` must be an integer >= 1, got"):

@@ -18,6 +18,7 @@ import contextlib
 import contextvars
 import functools
 import os
+import sys
 import threading
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
@@ -87,11 +88,9 @@ def limit(threads: int | None) -> Iterator[int | None]:
     if n is None:
         yield None
         return
-    from threadpoolctl import threadpool_limits  # type: ignore[import-untyped,unused-ignore]
-
     token = _CURRENT.set(n)
     try:
-        with threadpool_limits(limits=n):
+        with _controller().limit(limits=n):
             yield n
     finally:
         _CURRENT.reset(token)
@@ -107,10 +106,28 @@ def serial_blas() -> Iterator[None]:
     12.5k-vertex SCAPE pair on 2 cores: 5.6 s per match with two BLAS threads,
     4.9 s with one.
     """
-    from threadpoolctl import threadpool_limits  # type: ignore[import-untyped,unused-ignore]
-
-    with threadpool_limits(limits=1, user_api="blas"):
+    with _controller().limit(limits=1, user_api="blas"):
         yield
+
+
+_CONTROLLER: tuple[int, Any] | None = None
+
+
+def _controller() -> Any:
+    """The loaded BLAS/OpenMP libraries as threadpoolctl found them, found once.
+
+    ``threadpool_limits`` walks every loaded shared library on each call (about 1 ms,
+    several per match); the controller keeps what it found and is found again only
+    when a module has been imported since (a new native library comes with one).
+    """
+    global _CONTROLLER
+    from threadpoolctl import ThreadpoolController  # type: ignore[import-untyped,unused-ignore]
+
+    n = len(sys.modules)
+    kept = _CONTROLLER
+    if kept is None or kept[0] != n:
+        kept = _CONTROLLER = (n, ThreadpoolController())
+    return kept[1]
 
 
 def bounded(func: F) -> F:
