@@ -298,8 +298,9 @@ def test_orientation_operators_core_is_thread_independent_and_checks_input(small
         _core.orientation_operators(F, spec.evecs, nan, 10)
 
 
-def test_solve_is_the_least_squares_minimiser_of_the_three_terms():
+def test_solve_is_the_least_squares_minimiser_of_the_three_terms(monkeypatch):
     """The normal equations (Kronecker products) against lstsq on the stacked residuals."""
+    solves = []
     rng = np.random.default_rng(3)
     k, d = 5, 4
     As, At = rng.standard_normal((k, d)), rng.standard_normal((k, d))
@@ -329,6 +330,16 @@ def test_solve_is_the_least_squares_minimiser_of_the_three_terms():
         want = np.linalg.lstsq(np.stack(cols, axis=1), b, rcond=None)[0].reshape(k, k)
         got = fmap._solve(As, At, ls, lt, k, sign, (Os, Ot) if sign else None)
         np.testing.assert_allclose(got, want, rtol=0, atol=1e-8 * np.abs(want).max())
+        solves.append(got)
+
+    # a matrix Cholesky finds not positive definite goes to the general solve, same answer
+    def refuse(*args, **kwargs):
+        raise np.linalg.LinAlgError("not positive definite")
+
+    monkeypatch.setattr(fmap, "cho_factor", refuse)
+    for sign, want in zip((1, -1, 0), solves):
+        got = fmap._solve(As, At, ls, lt, k, sign, (Os, Ot) if sign else None)
+        np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-12)
 
 
 def test_orientation_operators_on_a_part_of_the_faces(figure_source):

@@ -30,6 +30,8 @@ densely, which is cheap for the ``k`` of this coarse fit (``FIT_K``).
 from __future__ import annotations
 
 import numpy as np
+from numpy.lib.stride_tricks import as_strided
+from scipy.linalg import cho_factor, cho_solve
 
 from . import _core, _threads
 from .laplacian import face_normals
@@ -362,27 +364,49 @@ def _solve(
     ``As``, ``At`` (k, d): the scaled descriptors' spectral coefficients; the two
     shapes' eigenvalues; with an orientation term, the operators (d, k, k) each.
     """
-    eye = np.eye(k)
-    # column-major vec: vec(C X) = (Xᵀ ⊗ I) vec(C), vec(Y C) = (I ⊗ Y) vec(C)
-    H = np.kron(At @ At.T, eye)
+    kk = k * k
+    # column-major vec: vec(C X) = (Xᵀ ⊗ I) vec(C), vec(Y C) = (I ⊗ Y) vec(C); the
+    # Kronecker terms are added on strided views of H instead of being formed
+    H = np.zeros((kk, kk))
+    _add_kron_eye(H, At @ At.T, k)
     g = (As @ At.T).reshape(-1, order="F")
     ls, lt = evals_s[:k], evals_t[:k]
     top = max(float(ls.max()), float(lt.max()), 1e-300)
     lap = ((lt[None, :] - ls[:, None]) / top) ** 2  # (C Λt − Λs C)_ab = C_ab (lt_b − ls_a)
-    H += W_LAPLACIAN * As.shape[1] * np.diag(lap.reshape(-1, order="F"))
+    diag = H.reshape(-1)[:: kk + 1]  # a view of H's diagonal
+    diag += W_LAPLACIAN * As.shape[1] * lap.reshape(-1, order="F")
     if orientation and operators is not None:
         Os, Ot = operators
         scale = float(np.mean([np.linalg.norm(o) for o in Os])) or 1.0
+        w = W_ORIENTATION / scale**2
         # ‖C Ot − s Os C‖²: (Ot Otᵀ ⊗ I) + (I ⊗ OsᵀOs) − s (Ot ⊗ Os + (Ot ⊗ Os)ᵀ)
-        TT = np.einsum("dab,dcb->ac", Ot, Ot)
-        SS = np.einsum("dba,dbc->ac", Os, Os)
+        _add_kron_eye(H, w * np.einsum("dab,dcb->ac", Ot, Ot), k)
+        _add_eye_kron(H, w * np.einsum("dba,dbc->ac", Os, Os), k)
         # X = Σ_d Ot_d ⊗ Os_d, (i k + j, l k + m) = Σ_d Ot_d[i, l] Os_d[j, m]: one product
         d = len(Ot)
-        X = (Ot.reshape(d, k * k).T @ Os.reshape(d, k * k)).reshape(k, k, k, k)
-        X = X.transpose(0, 2, 1, 3).reshape(k * k, k * k)
-        H += (W_ORIENTATION / scale**2) * (
-            np.kron(TT, eye) + np.kron(eye, SS) - float(np.sign(orientation)) * (X + X.T)
-        )
-    H += 1e-12 * np.trace(H) / len(H) * np.eye(len(H))
-    c = np.linalg.solve(H, g)
+        X = (Ot.reshape(d, kk).T @ Os.reshape(d, kk)).reshape(k, k, k, k)
+        X = X.transpose(0, 2, 1, 3).reshape(kk, kk)
+        ws = w * float(np.sign(orientation))
+        H -= ws * X
+        H -= ws * X.T
+    diag += 1e-12 * diag.sum() / kk
+    # H is a sum of Gram matrices and a positive diagonal: Cholesky (half an LU's work)
+    try:
+        c = cho_solve(cho_factor(H, check_finite=False), g, check_finite=False)
+    except np.linalg.LinAlgError:  # not numerically positive definite: the general solve
+        c = np.linalg.solve(H, g)
     return c.reshape(k, k, order="F")
+
+
+def _add_kron_eye(H: np.ndarray, P: np.ndarray, k: int) -> None:
+    """``H += P ⊗ I_k`` in place: ``H[i k + j, l k + j] += P[i, l]`` for every ``j``."""
+    kk, e = k * k, H.itemsize
+    view = as_strided(H, shape=(k, k, k), strides=((kk + 1) * e, k * kk * e, k * e))
+    view += P[None, :, :]  # view[j, i, l] is H[i k + j, l k + j]
+
+
+def _add_eye_kron(H: np.ndarray, S: np.ndarray, k: int) -> None:
+    """``H += I_k ⊗ S`` in place: ``H[i k + j, i k + m] += S[j, m]`` for every ``i``."""
+    kk, e = k * k, H.itemsize
+    view = as_strided(H, shape=(k, k, k), strides=((kk + 1) * k * e, kk * e, e))
+    view += S[None, :, :]  # view[i, j, m] is H[i k + j, i k + m]
