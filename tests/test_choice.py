@@ -1185,3 +1185,88 @@ def test_symmetry_rescues_nothing(figure_source, monkeypatch):
     hkmatch.symmetry(figure_source)
     assert seen and seen[0].excluded == [] and seen[0].overruled == []
     assert seen[0].fallback == [] and seen[0].rival == []
+
+
+def test_the_pool_needs_twins_only_when_it_reverses_more_than_it_keeps():
+    """``_needs_twins``: the most reversing candidate's mirror image would set a bar
+    (``ORIENTATION_BAR`` of its score turned over) that no candidate reaches."""
+    from types import SimpleNamespace
+
+    import hkmatch.choice as ch
+
+    def pool(*scores):
+        return [SimpleNamespace(orientation=o) for o in scores]
+
+    bar = ch.ORIENTATION_BAR
+    assert ch._needs_twins(pool(-0.9, -0.8, -0.2), 1)  # every candidate a mirror image
+    assert ch._needs_twins(pool(-0.9, 0.5 * bar), 1)  # the best far below the mirror's bar
+    assert not ch._needs_twins(pool(-0.9, 0.9), 1)  # the usual pool: both orientations
+    assert not ch._needs_twins(pool(-0.5, 0.36), 1)  # at the bar the mirror would set
+    assert not ch._needs_twins(pool(0.1, 0.2), 1)  # nothing reversing to mirror
+    assert ch._needs_twins(pool(0.9, 0.2), -1)  # symmetry()'s sign: reversing is wanted
+
+
+def _mirrored_pool(monkeypatch, shape):
+    """``shape``, a permuted copy of it and the copy's mirror map; every coarse map of a
+    pool between two different shapes is replaced by its mirror image (a pool of mirror
+    images), a self-map's (symmetry()) left as it is."""
+    import hkmatch.choice as ch
+    from conftest import permuted_copy
+
+    V2, F2, truth = permuted_copy(shape.V, shape.F, seed=3)
+    target = Shape(V2, F2, name="permuted mirror")
+    inverse = np.empty_like(truth)
+    inverse[truth] = np.arange(len(truth))
+    mirror = truth[mirror_ids(shape.V, 0)[inverse]]  # x -> -x on the target's ids
+    pointwise = ch.pointwise
+
+    def mirrored(pb, C, rows=None):
+        out = pointwise(pb, C) if rows is None else pointwise(pb, C, rows)
+        if pb.src is pb.tgt:
+            return out
+        return np.where(out >= 0, mirror[np.maximum(out, 0)], -1)
+
+    monkeypatch.setattr(ch, "pointwise", mirrored)
+    return target, truth, mirror
+
+
+def test_a_pool_of_mirror_images_gets_its_twins(monkeypatch, mirror_shape):
+    """Every candidate of the pool mirrored: with the target's symmetry the twins come in
+    and one wins (orientation preserving, the true map); without it a mirror image wins."""
+    import hkmatch.matching as hm
+    from conftest import K_FIGURE
+
+    source = Shape(mirror_shape.V, mirror_shape.F)  # the fixture's spectra stay as they are
+    target, truth, mirror = _mirrored_pool(monkeypatch, source)
+    m = hkmatch.match(source, target, k=K_FIGURE)
+    assert m.origin == "twin"
+    assert m.orientation > 0.9
+    assert np.mean(m.map == truth) > 0.95
+    # the symmetry the twins were composed with is the target's own, found once
+    kept = [v for k, v in target._derived.items() if k.startswith("mirror:")]
+    assert len(kept) == 1 and np.mean(kept[0] == mirror) > 0.95
+
+    asked = []
+    monkeypatch.setattr(hm, "_mirror", lambda shape, opt: asked.append(shape) or None)
+    m = hkmatch.match(source, target, k=K_FIGURE)
+    assert asked == [target]  # asked for, and refused: no twins
+    assert m.origin == "landmarks"
+    assert m.orientation < -0.9
+    assert np.mean(m.map == truth[mirror_ids(source.V, 0)]) > 0.95
+
+
+def test_a_pool_with_both_orientations_asks_for_no_symmetry(monkeypatch, mirror_shape):
+    """The usual pool (right maps beside mirror images): the twins are not made and the
+    target's symmetry is never computed."""
+    import hkmatch.matching as hm
+    from conftest import K_FIGURE, permuted_copy
+
+    source = Shape(mirror_shape.V, mirror_shape.F)  # the fixture's spectra stay as they are
+    V2, F2, truth = permuted_copy(source.V, source.F, seed=3)
+    target = Shape(V2, F2, name="permuted mirror")
+    asked = []
+    monkeypatch.setattr(hm, "_mirror", lambda shape, opt: asked.append(shape) or None)
+    m = hkmatch.match(source, target, k=K_FIGURE)
+    assert asked == []
+    assert m.origin == "landmarks" and m.orientation > 0.9
+    assert np.mean(m.map == truth) > 0.95

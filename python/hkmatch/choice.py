@@ -62,6 +62,14 @@ orientation-aware functional map that carries the shapes' wave kernel signatures
 places than the landmark sets do (where two landmarks were placed on swapped parts
 it often has the parts right, and the reverse), and it is judged by the same
 orientation and curvature tests.
+
+When the whole pool reverses the orientation more than it keeps it (every candidate
+below ``ORIENTATION_BAR`` of the most reversing one's score turned over: two
+landmarks on the wrong sides of a symmetric body, the landmark-free candidate
+mirrored too), each candidate gets a mirror twin, its initial map composed with the
+target's intrinsic symmetry (:func:`hkmatch.symmetry`, computed then and kept with
+the shape), judged like the rest.  The choice then chooses between twins instead of
+among mirror images.
 """
 
 from __future__ import annotations
@@ -94,6 +102,9 @@ __all__ = [
     "rescue",
 ]
 
+#: the index of a mirror twin (:func:`evaluate_pool`): neither a landmark set (>= 0) nor
+#: the landmark-free candidate (-1)
+TWIN_INDEX = -2
 #: how far apart (in units of sqrt(target area)) two solutions' images must lie
 #: on average to count as clearly different solutions for ``runner_up_ratio``
 DIFFERENT_SOLUTION = 0.1
@@ -476,6 +487,9 @@ class Candidate:
         #: the last step of the refinement that made ``refined``: its images of more
         #: vertices (:func:`coarse_images`)
         self.last: LastStep | None = None
+        #: the mirror twin of a pool candidate (:func:`evaluate_pool`): its initial map
+        #: composed with the target's intrinsic symmetry
+        self.twin = False
 
     @property
     def from_landmarks(self) -> bool:
@@ -491,6 +505,7 @@ def evaluate_pool(
     *,
     orientation: int,
     descriptors: bool = False,
+    mirror: Callable[[], np.ndarray | None] | None = None,
 ) -> list[Candidate]:
     """Fit, coarsely refine and score every landmark set of ``pool``.
 
@@ -500,6 +515,15 @@ def evaluate_pool(
     over (:class:`CurvatureTest`).  With
     ``descriptors`` (and an orientation term), the landmark-free candidate fitted
     to the wave kernel signatures comes last, with index -1.
+
+    When the pool turns the orientation over more than it keeps it (:func:`_needs_twins`:
+    every candidate scores below ``ORIENTATION_BAR`` of the most reversing one's mirror
+    image), ``mirror()`` gives the target's intrinsic symmetry (a self-map, or None) and
+    every candidate gets a mirror twin: its initial map composed with the symmetry,
+    coarsely refined and scored in the same way (index ``TWIN_INDEX``, ``twin`` set).
+    A pool of mirror images (two landmarks on the wrong sides of a symmetric body, and
+    the landmark-free candidate mirrored too) then holds the orientation-preserving
+    maps as well, instead of leaving the choice to the best of the mirror images.
     """
     curv = CurvatureTest(pb.src, pb.tgt, pb.ss)
     # the vertices whose refined images are read: the two tests'
@@ -525,9 +549,43 @@ def evaluate_pool(
         c.orientation = c.first_orientation = orient.score(ref[orient.query])
         c.curvature_error = curv.score(ref)
         out.append(c)
+    twins = orientation and mirror is not None and _needs_twins(out, orientation)
+    sym = mirror() if twins and mirror is not None else None
+    if sym is not None:
+        for (_, C), initial in zip(list(fits), list(initials)):
+            twin = np.where(initial >= 0, sym[np.maximum(initial, 0)], -1)
+            initials.append(twin)
+            ref, last = _coarse(pb, twin, need)
+            c = Candidate(TWIN_INDEX, C @ _symmetry_fmap(pb, sym, C.shape[0]), ref)
+            c.twin, c.last = True, last
+            c.orientation = c.first_orientation = orient.score(ref[orient.query])
+            c.curvature_error = curv.score(ref)
+            out.append(c)
     if orientation:
         _second_chances(pb, out, initials, orient, curv, need, orientation)
     return out
+
+
+def _needs_twins(cands: list[Candidate], sign: int) -> bool:
+    """Whether the pool needs mirror twins: it reverses ``sign`` more than it keeps it.
+
+    True when the most reversing candidate's mirror image would set a bar
+    (``ORIENTATION_BAR`` of its score turned over) that no candidate of the pool reaches.
+    """
+    scores = [sign * c.orientation for c in cands]
+    lo, hi = min(scores), max(scores)
+    return lo < 0 and hi < ORIENTATION_BAR * -lo
+
+
+def _symmetry_fmap(pb: Problem, sym: np.ndarray, k: int) -> np.ndarray:
+    """The target's symmetry ``sym`` as a functional map (k x k): ``Φt S ≈ Φt[sym]``.
+
+    A candidate's map ``C`` composed with it, ``C S``, is its twin's functional map.
+    """
+    phi = pb.ts.evecs[:, :k]
+    m = pb.tgt.laplacian()[1].diagonal()
+    ok = np.flatnonzero(sym >= 0)
+    return phi[ok].T @ (m[ok, None] * phi[sym[ok]])  # type: ignore[no-any-return]
 
 
 def _second_chances(
@@ -876,11 +934,14 @@ def choose(
     resolve_flips: bool,
     exclude_identity: bool,
     implied: Callable[[Candidate], float] | None = None,
+    mirror: Callable[[], np.ndarray | None] | None = None,
 ) -> Choice:
     """Evaluate the pool and choose (see the module docs and :func:`hkmatch.match`, step 6).
 
     ``implied(candidate)``: the landmark energy of the descriptor candidate's coarse
     map, by which a landmark candidate may contest its win (:func:`_contest`).
+    ``mirror()``: the target's intrinsic symmetry, asked for only when the pool needs
+    mirror twins (:func:`evaluate_pool`; never for :func:`hkmatch.symmetry`).
     """
     # symmetry(): the self-map wanted is the mirror, orientation reversing
     sign = (-1 if exclude_identity else 1) if resolve_flips else 0
@@ -893,7 +954,13 @@ def choose(
     # rank by) and is left out of symmetry(), whose self-map it would not find
     with _threads.serial_blas():  # small products between the core's parallel kernels
         evaluated = evaluate_pool(
-            pb, sets, pool, orient, orientation=sign, descriptors=not exclude_identity
+            pb,
+            sets,
+            pool,
+            orient,
+            orientation=sign,
+            descriptors=not exclude_identity,
+            mirror=None if exclude_identity else mirror,
         )
     for c in evaluated:
         if c.from_landmarks:

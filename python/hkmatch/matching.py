@@ -97,7 +97,9 @@ class Match:
     origin : str
         Where the map came from: ``"landmarks"`` (a landmark set of the search),
         ``"descriptors"`` (the landmark-free wave-kernel-signature candidate of the
-        choice, step 6) or ``"given"`` (``landmarks`` were passed).
+        choice, step 6), ``"twin"`` (the mirror twin of a pool candidate, step 6: its
+        map composed with the target's intrinsic symmetry, made only when the whole
+        pool reverses the orientation) or ``"given"`` (``landmarks`` were passed).
     """
 
     map: np.ndarray
@@ -443,6 +445,7 @@ def _match(
                 resolve_flips=opt.resolve_flips,
                 exclude_identity=opt.exclude_identity,
                 implied=lambda c: _implied_energy(pb, found, c, threads),
+                mirror=lambda: _mirror(tgt, opt),
             )
         scores = np.full(len(found.sets), np.nan)
         for c in ch.evaluated:
@@ -518,7 +521,21 @@ def _chosen(found: Search, best: Candidate) -> tuple[np.ndarray, float, str, np.
     """
     if best.from_landmarks:
         return found.sets[best.index], float(found.energies[best.index]), "landmarks", None
-    return found.sets[found.rank[0]].copy(), float("nan"), "descriptors", found.sample
+    origin = "twin" if best.twin else "descriptors"
+    return found.sets[found.rank[0]].copy(), float("nan"), origin, found.sample
+
+
+def _mirror(shape: Shape, opt: MatchOptions) -> np.ndarray | None:
+    """The intrinsic symmetry of ``shape`` (:func:`symmetry`'s map), once per shape and options.
+
+    For the choice's mirror twins (:func:`hkmatch.choice.evaluate_pool`); None when the
+    self-map found does not reverse the orientation (no mirror symmetry to compose with).
+    """
+    key = f"mirror:{dataclasses.replace(opt, threads=None)!r}"
+    if key not in shape._derived:
+        m = match(shape, shape, options=dataclasses.replace(opt, exclude_identity=True))
+        shape._derived[key] = m.map if m.orientation < 0 else None
+    return shape._derived[key]  # type: ignore[no-any-return]
 
 
 def _refinement_start(pb: Problem, c: Candidate, opt: MatchOptions) -> np.ndarray:
