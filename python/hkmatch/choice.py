@@ -66,7 +66,7 @@ orientation and curvature tests.
 When the whole pool reverses the orientation more than it keeps it (every candidate
 below ``ORIENTATION_BAR`` of the most reversing one's score turned over: two
 landmarks on the wrong sides of a symmetric body, the landmark-free candidate
-mirrored too), each candidate gets a mirror twin, its initial map composed with the
+mirrored too), each candidate gets a mirror twin, its coarse map composed with the
 target's intrinsic symmetry (:func:`hkmatch.symmetry`, computed then and kept with
 the shape), judged like the rest.  The choice then chooses between twins instead of
 among mirror images.
@@ -487,7 +487,7 @@ class Candidate:
         #: the last step of the refinement that made ``refined``: its images of more
         #: vertices (:func:`coarse_images`)
         self.last: LastStep | None = None
-        #: the mirror twin of a pool candidate (:func:`evaluate_pool`): its initial map
+        #: the mirror twin of a pool candidate (:func:`evaluate_pool`): its coarse map
         #: composed with the target's intrinsic symmetry
         self.twin = False
 
@@ -519,8 +519,11 @@ def evaluate_pool(
     When the pool turns the orientation over more than it keeps it (:func:`_needs_twins`:
     every candidate scores below ``ORIENTATION_BAR`` of the most reversing one's mirror
     image), ``mirror()`` gives the target's intrinsic symmetry (a self-map, or None) and
-    every candidate gets a mirror twin: its initial map composed with the symmetry,
-    coarsely refined and scored in the same way (index ``TWIN_INDEX``, ``twin`` set).
+    every candidate gets a mirror twin: its coarse map (and its initial map, for the
+    repairs) composed with the symmetry, scored in the same way (index ``TWIN_INDEX``,
+    ``twin`` set).  Composed with the refined map, not refined again: the refinement
+    on samples of the two shapes is not exactly symmetric, and the twin of a mixed
+    map refined anew need not be the mixed map turned over.
     A pool of mirror images (two landmarks on the wrong sides of a symmetric body, and
     the landmark-free candidate mirrored too) then holds the orientation-preserving
     maps as well, instead of leaving the choice to the best of the mirror images.
@@ -552,15 +555,15 @@ def evaluate_pool(
     twins = orientation and mirror is not None and _needs_twins(out, orientation)
     sym = mirror() if twins and mirror is not None else None
     if sym is not None:
-        for (_, C), initial in zip(list(fits), list(initials)):
-            twin = np.where(initial >= 0, sym[np.maximum(initial, 0)], -1)
-            initials.append(twin)
-            ref, last = _coarse(pb, twin, need)
-            c = Candidate(TWIN_INDEX, C @ _symmetry_fmap(pb, sym, C.shape[0]), ref)
-            c.twin, c.last = True, last
+        for c0, initial in zip(list(out), list(initials)):
+            ref = _composed(sym, c0.refined)
+            c = Candidate(TWIN_INDEX, c0.fmap @ _symmetry_fmap(pb, sym, c0.fmap.shape[0]), ref)
+            c.twin = True
+            c.last = None if c0.last is None else _MirroredStep(c0.last, sym)
             c.orientation = c.first_orientation = orient.score(ref[orient.query])
             c.curvature_error = curv.score(ref)
             out.append(c)
+            initials.append(_composed(sym, initial))
     if orientation:
         _second_chances(pb, out, initials, orient, curv, need, orientation)
     return out
@@ -575,6 +578,22 @@ def _needs_twins(cands: list[Candidate], sign: int) -> bool:
     scores = [sign * c.orientation for c in cands]
     lo, hi = min(scores), max(scores)
     return lo < 0 and hi < ORIENTATION_BAR * -lo
+
+
+def _composed(sym: np.ndarray, image: np.ndarray) -> np.ndarray:
+    """The map ``sym ∘ image`` (``-1`` stays ``-1``)."""
+    return np.where(image >= 0, sym[np.maximum(image, 0)], -1)
+
+
+class _MirroredStep(LastStep):
+    """A coarse refinement's last step followed by the target's symmetry (a twin's)."""
+
+    def __init__(self, step: LastStep, sym: np.ndarray) -> None:
+        self.step, self.sym = step, sym
+
+    def images(self, points: np.ndarray) -> np.ndarray:
+        """``sym`` of the images the mirrored candidate's last step gives ``points``."""
+        return _composed(self.sym, self.step.images(points))
 
 
 def _symmetry_fmap(pb: Problem, sym: np.ndarray, k: int) -> np.ndarray:
