@@ -1270,3 +1270,25 @@ def test_a_pool_with_both_orientations_asks_for_no_symmetry(monkeypatch, mirror_
     assert asked == []
     assert m.origin == "landmarks" and m.orientation > 0.9
     assert np.mean(m.map == truth) > 0.95
+
+
+def test_a_failed_symmetry_leaves_the_twins_out_with_a_warning(monkeypatch, mirror_shape):
+    """The self-match behind the twins fails: the pair is still matched (without twins,
+    so the mirrored pool's mirror image) and a ShapeWarning names the error."""
+    import hkmatch.matching as hm
+    from conftest import K_FIGURE
+
+    source = Shape(mirror_shape.V, mirror_shape.F)
+    target, truth, _ = _mirrored_pool(monkeypatch, source)
+    real = hm.match
+
+    def failing(s, t, **kw):
+        if s is t:
+            raise RuntimeError("eigensolver broke down")
+        return real(s, t, **kw)
+
+    monkeypatch.setattr(hm, "match", failing)
+    with pytest.warns(hkmatch.ShapeWarning, match=r"mirror twins failed \(RuntimeError: eigen"):
+        m = hkmatch.match(source, target, k=K_FIGURE)
+    assert m.origin == "landmarks" and m.orientation < -0.9
+    assert [v for k, v in target._derived.items() if k.startswith("mirror:")] == [None]

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+import warnings
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -39,7 +40,7 @@ from .heat import _check_ids, _check_times
 from .propagation import Problem, both_spectra, pointwise, residuals
 from .refine import OrientationTerm, read_rows, refine_map
 from .search import CANDIDATE_DTYPE, Search, search, solution_dtype
-from .shape import InputError, Shape, as_shape
+from .shape import InputError, Shape, ShapeWarning, as_shape
 
 __all__ = ["Match", "MatchOptions", "match", "symmetry"]
 
@@ -529,12 +530,23 @@ def _mirror(shape: Shape, opt: MatchOptions) -> np.ndarray | None:
     """The intrinsic symmetry of ``shape`` (:func:`symmetry`'s map), once per shape and options.
 
     For the choice's mirror twins (:func:`hkmatch.choice.evaluate_pool`); None when the
-    self-map found does not reverse the orientation (no mirror symmetry to compose with).
+    self-map found does not reverse the orientation (no mirror symmetry to compose with),
+    or when the self-match fails: the twins are a second chance, so the pair goes on
+    without them (with a :class:`ShapeWarning` naming the error).
     """
     key = f"mirror:{dataclasses.replace(opt, threads=None)!r}"
     if key not in shape._derived:
-        m = match(shape, shape, options=dataclasses.replace(opt, exclude_identity=True))
-        shape._derived[key] = m.map if m.orientation < 0 else None
+        try:
+            m = match(shape, shape, options=dataclasses.replace(opt, exclude_identity=True))
+            shape._derived[key] = m.map if m.orientation < 0 else None
+        except Exception as exc:  # any failure only leaves the twins out
+            warnings.warn(
+                f"{shape.name}: the intrinsic symmetry for the choice's mirror twins failed "
+                f"({type(exc).__name__}: {exc}); the pair is chosen without them",
+                ShapeWarning,
+                stacklevel=2,
+            )
+            shape._derived[key] = None
     return shape._derived[key]  # type: ignore[no-any-return]
 
 
