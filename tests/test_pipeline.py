@@ -142,16 +142,20 @@ def test_flip_is_resolved_on_a_mirror_symmetric_shape(mirror_shape):
     """On a mirror-symmetric shape the mirror map ties on energy; orientation decides.
 
     The target is a slightly stretched, permuted copy, for which the mirror solution
-    happens to have the (marginally) lower energy: energy alone picks the flip.
+    happens to have the (marginally) lower energy: energy alone picks the flip.  On a
+    fresh copy of the fixture: that margin is of the order of the rounding, and a
+    spectrum another test cached at a larger k (its first 30 pairs from another solve)
+    can tip it.
     """
     V = mirror_shape.V
+    source = hkmatch.Shape(V, mirror_shape.F, name="mirror")
     V2, F2, truth = permuted_copy(V * np.array([1.04, 1.0, 0.97]), mirror_shape.F, seed=3)
     target = hkmatch.Shape(V2, F2, name="mirror-stretched")
     _, mirror = cKDTree(V).query(V * np.array([-1.0, 1.0, 1.0]))
-    m0 = hkmatch.match(mirror_shape, target, k=30, resolve_flips=False)
+    m0 = hkmatch.match(source, target, k=30, resolve_flips=False)
     assert np.mean(m0.map == truth[mirror]) >= 0.95  # energy alone: the mirror image
     assert m0.orientation < -0.5
-    m = hkmatch.match(mirror_shape, target, k=30)
+    m = hkmatch.match(source, target, k=30)
     assert np.mean(m.map == truth) >= 0.95
     assert m.orientation > 0.5
     # the mirror twin's landmarks were in the pool, with the same energy; fitted with
