@@ -486,7 +486,7 @@ class Candidate:
         self.term: OrientationTerm | None = None
         #: the last step of the refinement that made ``refined``: its images of more
         #: vertices (:func:`coarse_images`)
-        self.last: LastStep | None = None
+        self.last: LastStep | _MirroredStep | None = None
         #: the mirror twin of a pool candidate (:func:`evaluate_pool`): its coarse map
         #: composed with the target's intrinsic symmetry
         self.twin = False
@@ -552,12 +552,14 @@ def evaluate_pool(
         c.orientation = c.first_orientation = orient.score(ref[orient.query])
         c.curvature_error = curv.score(ref)
         out.append(c)
-    twins = orientation and mirror is not None and _needs_twins(out, orientation)
-    sym = mirror() if twins and mirror is not None else None
+    sym = None
+    if orientation and mirror is not None and _needs_twins(out, orientation):
+        sym = mirror()
     if sym is not None:
+        S = _symmetry_fmap(pb, sym, out[0].fmap.shape[0])  # every fit has the same k
         for c0, initial in zip(list(out), list(initials)):
             ref = _composed(sym, c0.refined)
-            c = Candidate(TWIN_INDEX, c0.fmap @ _symmetry_fmap(pb, sym, c0.fmap.shape[0]), ref)
+            c = Candidate(TWIN_INDEX, c0.fmap @ S, ref)
             c.twin = True
             c.last = None if c0.last is None else _MirroredStep(c0.last, sym)
             c.orientation = c.first_orientation = orient.score(ref[orient.query])
@@ -585,10 +587,13 @@ def _composed(sym: np.ndarray, image: np.ndarray) -> np.ndarray:
     return np.where(image >= 0, sym[np.maximum(image, 0)], -1)
 
 
-class _MirroredStep(LastStep):
-    """A coarse refinement's last step followed by the target's symmetry (a twin's)."""
+class _MirroredStep:
+    """A coarse refinement's last step followed by the target's symmetry (a twin's).
 
-    def __init__(self, step: LastStep, sym: np.ndarray) -> None:
+    Read like a :class:`hkmatch.refine.LastStep`: through :meth:`images` only.
+    """
+
+    def __init__(self, step: LastStep | _MirroredStep, sym: np.ndarray) -> None:
         self.step, self.sym = step, sym
 
     def images(self, points: np.ndarray) -> np.ndarray:

@@ -537,7 +537,7 @@ def _mirror(shape: Shape, opt: MatchOptions) -> np.ndarray | None:
     key = f"mirror:{dataclasses.replace(opt, threads=None)!r}"
     if key not in shape._derived:
         try:
-            m = match(shape, shape, options=dataclasses.replace(opt, exclude_identity=True))
+            m = symmetry(shape, options=opt)
             shape._derived[key] = m.map if m.orientation < 0 else None
         except Exception as exc:  # any failure only leaves the twins out
             warnings.warn(
