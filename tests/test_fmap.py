@@ -135,6 +135,19 @@ def test_landmark_sets_contain_the_truth_first(figure_source, figure_permuted):
         exclude_identity=True,
     )
     assert not any(np.all(s[:, 0] == s[:, 1]) for s in sets_s)
+    # a target with fewer features than a set has landmarks: injective sets of as many
+    # as it has (it used to give no set at all)
+    few = np.sort(np.argsort(e1.min(axis=0))[:3])
+    sets_f, inc_f = landmarks.landmark_sets(
+        e1[:, few],
+        P,
+        Q[few],
+        landmarks.biharmonic_distances(pb.ss, P),
+        landmarks.biharmonic_distances(pb.ts, Q[few]),
+    )
+    assert len(P) > 3 and sets_f.shape[1:] == (3, 2) and len(sets_f) >= 1
+    for one in sets_f:
+        assert len(set(one[:, 1].tolist())) == 3 and np.all(np.isin(one[:, 1], Q[few]))
 
 
 def test_pointwise_descent_matches_the_exhaustive_search(

@@ -100,7 +100,9 @@ def landmark_sets(
     """
     best = np.min(e1, axis=1)
     first = int(np.argmin(best))
-    src, spacing = _spread(Bs, first, set_size)
+    # no more landmarks than the target has features: an injective set of more does not
+    # exist (a target with 3 features against a source with 4 would give no set)
+    src, spacing = _spread(Bs, first, min(set_size, len(Q)))
     # target candidates of one source landmark must be at least half the spacing
     # of the source landmarks apart, so that they stand for different parts
     radius = 0.5 * spacing if np.isfinite(spacing) else 0.0
