@@ -4,8 +4,10 @@
     python benchmarks/bench_choice.py tosca_r --pair horse15:horse7 [--pair ...]
 
 Every pair of the dataset (every K-th) is matched by ``hkmatch.match`` with its
-defaults.  Then every candidate of the pool the choice judged (step 6: the landmark
-sets and the landmark-free candidate) whose coarse map preserves the orientation
+defaults but the two-way check (``two_way=False``: this is the forward run's pool, and
+step 9 may replace its map by the run back's).  Then every candidate of the pool the
+choice judged (step 6: the landmark sets and the landmark-free candidate) whose coarse
+map preserves the orientation
 (score > 0) is refined as the chosen one was (step 8 from its own coarse map, with its
 trusted cells and orientation term: ``hkmatch.matching.refined_candidate``) and scored
 against the ground truth like the chosen map (``hkmatch.evaluate.score``, flips
@@ -53,7 +55,7 @@ NO_RIGHT_MAP = 0.1
 
 
 def recorded_match(src: Shape, tgt: Shape) -> tuple[hkmatch.Match, Any, Any, Any]:
-    """``hkmatch.match(src, tgt)`` with its defaults; the problem, the choice it made and
+    """``hkmatch.match(src, tgt, two_way=False)``: the problem, the choice it made and
     the candidate whose map it returned (the choice's, or the one step 8 rescued)."""
     seen: dict[str, Any] = {}
     real_choose, real_rescue = matching.choose, matching.rescue
@@ -71,7 +73,7 @@ def recorded_match(src: Shape, tgt: Shape) -> tuple[hkmatch.Match, Any, Any, Any
 
     matching.choose, matching.rescue = choosing, rescuing
     try:
-        m = hkmatch.match(src, tgt)
+        m = hkmatch.match(src, tgt, two_way=False)
     finally:
         matching.choose, matching.rescue = real_choose, real_rescue
     if "choice" not in seen:
@@ -80,7 +82,7 @@ def recorded_match(src: Shape, tgt: Shape) -> tuple[hkmatch.Match, Any, Any, Any
 
 
 def pool_errors(src: Shape, tgt: Shape, truth: Any) -> tuple[hkmatch.Match, list[dict]]:
-    """``hkmatch.match(src, tgt)`` and a row per orientation-preserving pool candidate.
+    """``hkmatch.match(src, tgt, two_way=False)`` and a row per oriented pool candidate.
 
     The chosen candidate always has a row (when every candidate reverses the
     orientation the choice still takes one).

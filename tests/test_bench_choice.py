@@ -37,7 +37,7 @@ def test_recorded_match_is_the_match_and_restores_choose(bench, pair):
     m, pb, ch, winner = bench.recorded_match(S, T)
     assert (matching.choose, matching.rescue) == real
     assert winner is ch.best  # nothing rescued on this pair
-    assert np.array_equal(m.map, hkmatch.match(S, T).map)
+    assert np.array_equal(m.map, hkmatch.match(S, T, two_way=False).map)
     assert ch.best in ch.evaluated and pb.src is S and pb.tgt is T
 
 

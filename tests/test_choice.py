@@ -842,7 +842,8 @@ def test_the_final_refinement_carries_the_winners_orientation_term(
         return real(*args, **kwargs)
 
     monkeypatch.setattr(matching, "refine_map", spy)
-    m = hkmatch.match(figure_source, figure_target)
+    # the forward run alone (step 9's run back would refine, and choose, again)
+    m = hkmatch.match(figure_source, figure_target, two_way=False)
     assert seen == [None]
     made = []
     real_choose = ch.choose
@@ -855,7 +856,7 @@ def test_the_final_refinement_carries_the_winners_orientation_term(
 
     monkeypatch.setattr(matching, "choose", reoriented)
     seen.clear()
-    hkmatch.match(figure_source, figure_target)
+    hkmatch.match(figure_source, figure_target, two_way=False)
     assert isinstance(made[0], OrientationTerm) and seen[0] is made[0]
     seen.clear()
     hkmatch.match(figure_source, figure_target, landmarks=m.landmarks)
@@ -1157,7 +1158,7 @@ def test_the_match_takes_a_rescued_candidate(figure_source, figure_target, monke
 
     monkeypatch.setattr(matching, "choose", spy_choose)
     monkeypatch.setattr(matching, "rescue", rescued)
-    m = hkmatch.match(figure_source, figure_target)
+    m = hkmatch.match(figure_source, figure_target, two_way=False)  # the forward run alone
     c = seen["c"]
     np.testing.assert_array_equal(m.map, seen["map"])
     np.testing.assert_array_equal(m.landmarks, seen["sets"][c.index])
@@ -1238,7 +1239,8 @@ def test_a_pool_of_mirror_images_gets_its_twins(monkeypatch, mirror_shape):
 
     source = Shape(mirror_shape.V, mirror_shape.F)  # the fixture's spectra stay as they are
     target, truth, mirror = _mirrored_pool(monkeypatch, source)
-    m = hkmatch.match(source, target, k=K_FIGURE)
+    # step 6 alone: step 9's run back (its pool mirrored too) is not what is tested
+    m = hkmatch.match(source, target, k=K_FIGURE, two_way=False)
     assert m.origin == "twin"
     assert m.orientation > 0.9
     assert np.mean(m.map == truth) > 0.95
@@ -1248,7 +1250,7 @@ def test_a_pool_of_mirror_images_gets_its_twins(monkeypatch, mirror_shape):
 
     asked = []
     monkeypatch.setattr(hm, "_mirror", lambda shape, opt: asked.append(shape) or None)
-    m = hkmatch.match(source, target, k=K_FIGURE)
+    m = hkmatch.match(source, target, k=K_FIGURE, two_way=False)
     assert asked == [target]  # asked for, and refused: no twins
     assert m.origin == "landmarks"
     assert m.orientation < -0.9
@@ -1289,6 +1291,6 @@ def test_a_failed_symmetry_leaves_the_twins_out_with_a_warning(monkeypatch, mirr
 
     monkeypatch.setattr(hm, "match", failing)
     with pytest.warns(hkmatch.ShapeWarning, match=r"mirror twins failed \(RuntimeError: eigen"):
-        m = hkmatch.match(source, target, k=K_FIGURE)
+        m = hkmatch.match(source, target, k=K_FIGURE, two_way=False)  # step 6 alone
     assert m.origin == "landmarks" and m.orientation < -0.9
     assert [v for k, v in target._derived.items() if k.startswith("mirror:")] == [None]

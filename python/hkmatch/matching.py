@@ -12,6 +12,8 @@ flip / part-swap choice   :mod:`hkmatch.choice` (orientation-aware functional ma
 propagation               :mod:`hkmatch.propagation` (heat-kernel-map nearest
                           neighbours, functional map to vertex map)
 refinement                :mod:`hkmatch.refine` (ZoomOut)
+two-way check             :mod:`hkmatch.twoway` (the pair matched back; the answer
+                          both shapes agree on)
 ========================  ==========================================================
 """
 
@@ -21,7 +23,7 @@ import dataclasses
 import time
 import warnings
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Callable, TypeVar
 
 import numpy as np
 
@@ -41,8 +43,11 @@ from .propagation import Problem, both_spectra, pointwise, residuals
 from .refine import OrientationTerm, read_rows, refine_map
 from .search import CANDIDATE_DTYPE, Search, search, solution_dtype
 from .shape import InputError, Shape, ShapeWarning, as_shape
+from .twoway import AGREEMENT, Verdict, agreement, inverse, judge
 
 __all__ = ["Match", "MatchOptions", "match", "symmetry"]
+
+_T = TypeVar("_T")
 
 #: landmark sets of lowest energy that are fitted, refined and compared
 N_POOL = 4
@@ -79,8 +84,10 @@ class Match:
         when the geodesic distortion overruled the curvature (a near-tie or a
         contested call), the ratio of the two candidates' curvature errors,
         however close their maps; with ``resolve_flips=False`` the ratio of
-        their energies.  Close to 1: an ambiguous match (a mirror image, a
-        front/back turn or a part swap fits almost as well).  NaN when there was
+        their energies; when the two runs of the two-way check (step 9)
+        disagreed, at most the ratio of their two-way scores.  Close to 1: an
+        ambiguous match (a mirror image, a front/back turn or a part swap fits
+        almost as well).  NaN when there was
         no alternative (landmarks given, or no clearly different solution).
     orientation : float
         Orientation consistency of the map in [-1, 1]: +1 preserves the surface
@@ -100,7 +107,9 @@ class Match:
         ``"descriptors"`` (the landmark-free wave-kernel-signature candidate of the
         choice, step 6), ``"twin"`` (the mirror twin of a pool candidate, step 6: its
         map composed with the target's intrinsic symmetry, made only when the whole
-        pool reverses the orientation) or ``"given"`` (``landmarks`` were passed).
+        pool reverses the orientation), ``"reverse"`` (the pair matched from the
+        target back, read forward: the two-way check of step 9 preferred it) or
+        ``"given"`` (``landmarks`` were passed).
     """
 
     map: np.ndarray
@@ -174,6 +183,10 @@ class MatchOptions:
         Eigenpairs the refinement ends at (None: ``k``).  Larger values continue
         ZoomOut past ``k`` with the same step (the spectrum stage then computes
         ``refine_k`` eigenpairs; the search and the choice use the first ``k``).
+    two_way : bool
+        Match the pair back from the target too and, when the two answers
+        disagree, keep the one both shapes agree on better (step 9,
+        :mod:`hkmatch.twoway`; automatic mode with ``refine`` only).
     """
 
     k: int = 100
@@ -190,6 +203,7 @@ class MatchOptions:
     refine: bool = True
     refine_vertices: int | None = 5000
     refine_k: int | None = None
+    two_way: bool = True
 
     def __post_init__(self) -> None:
         for name, lo in (
@@ -247,6 +261,7 @@ class MatchOptions:
             refine=bool(self.refine),
             refine_vertices=self.refine_vertices,
             refine_k=self.k_refine,
+            two_way=bool(self.two_way),
             landmarks_given=landmarks_given,
         )
 
@@ -370,6 +385,18 @@ def match(
        the bar wins, without the margin.
        ``distance`` and ``orientation`` then describe the refined map.
 
+    9. Two-way check (``two_way``, :mod:`hkmatch.twoway`): steps 1-8 again from
+       the target back to the source.  When fewer than 80 % of the source
+       vertices come back within 0.05 sqrt(area) of where they started under
+       the backward map after the forward one, the two runs disagree: each
+       map is scored, read in both directions (its inverse by nearest image),
+       by the sum of its two curvature errors times the sum of its two
+       geodesic distortions, and the lower wins unless its orientation score
+       is below 0.7 of the other's.  When the backward map wins it is the
+       result, read forward (``origin == "reverse"``, its landmarks turned
+       round), and ``runner_up_ratio`` is the ratio of the two scores (also
+       when the forward map wins and the ratio is lower than step 6's).
+
     With ``landmarks=[(p, q), ...]`` steps 3-6 are skipped and the map is
     propagated from the given pairs: every source vertex takes its nearest
     target vertex under L∞ in their heat-kernel-map space (the paper's
@@ -389,7 +416,7 @@ def match(
         Fields of :class:`MatchOptions` (``k``, ``n_times``, ``times``, ``hks``,
         ``threads``, ``seed``, ``n_sample``, ``n_pool``, ``max_features``,
         ``resolve_flips``, ``exclude_identity``, ``refine``,
-        ``refine_vertices``), overriding those of ``options``.
+        ``refine_vertices``, ``refine_k``, ``two_way``), overriding those of ``options``.
 
     Returns
     -------
@@ -408,7 +435,10 @@ def _match(
 
     auto = landmarks is None
     threads = opt.threads
-    prog = Progress((8 if auto else 4) + bool(opt.refine), enabled=progress)
+    prog = Progress(
+        (8 if auto else 4) + bool(opt.refine) + _two_way(opt, auto, source, target),
+        enabled=progress,
+    )
     with prog.stage("load"):
         src = as_shape(source, "source")
         tgt = target if target is source else as_shape(target, "target")
@@ -493,7 +523,21 @@ def _match(
                     chosen, energy, origin, sample = _chosen(found, best)
             if sample is not None:
                 chosen, energy = _implied(pb, chosen, full_map, sample, threads)
-            full_dist[pb.s_ids] = residuals(pb, chosen, bool(opt.hks), full_map[pb.s_ids], threads)
+        if _two_way(opt, auto, src, tgt):
+            with prog.stage("two-way check"):
+                back = _two_way_back(src, tgt, opt)
+                verdict = _two_way_verdict(pb, orient, full_map, back)
+                if verdict is not None and verdict.backward and back is not None:
+                    # the backward run's refined map read forward (refined forward
+                    # again from there, without that run's orientation term, it came
+                    # out less accurate: SCAPE mesh007 -> mesh019 0.025 -> 0.030)
+                    full_map = inverse(tgt, src, back.map)
+                    chosen = back.landmarks[:, ::-1].copy()
+                    energy = float(pb.energies(chosen[None], None, threads)[0])
+                    origin, ratio = "reverse", verdict.ratio
+                elif verdict is not None:
+                    ratio = verdict.ratio if np.isnan(ratio) else min(ratio, verdict.ratio)
+        full_dist[pb.s_ids] = residuals(pb, chosen, bool(opt.hks), full_map[pb.s_ids], threads)
     orientation = orient.score(full_map[orient.query])
     prog.close()
     timings = dict(prog.timings)
@@ -512,6 +556,54 @@ def _match(
         params=opt.params(len(pb.times), not auto),
         origin=origin,
     )
+
+
+def _two_way(opt: MatchOptions, auto: bool, source: Any, target: Any) -> bool:
+    """Whether step 9 runs: automatic, refined, not a self-match (:func:`symmetry`)."""
+    return bool(opt.two_way and auto and opt.refine and not opt.exclude_identity) and (
+        source is not target
+    )
+
+
+def _two_way_back(src: Shape, tgt: Shape, opt: MatchOptions) -> Match | None:
+    """The pair matched from the target back to the source (steps 1-8, no step 9).
+
+    None when that run fails (with a :class:`ShapeWarning` naming the error): the run
+    back is a second opinion, so a pair the forward run matched keeps its map (the
+    search can find no landmark set from one side of a mesh that it finds from the
+    other, e.g. on a non-manifold bow tie).
+    """
+    return _or_warn(
+        lambda: _match(
+            tgt, src, None, dataclasses.replace(opt, two_way=False), False, time.perf_counter()
+        ),
+        f"{tgt._label} -> {src._label}: the match back for the two-way check",
+        "the forward map is kept unchecked",
+    )
+
+
+def _or_warn(run: Callable[[], _T], what: str, instead: str) -> _T | None:
+    """``run()``, or None with a :class:`ShapeWarning` naming the error.
+
+    For the second opinions of a match (the mirror twins, the two-way check): any
+    failure of theirs only leaves them out, it must not fail a pair that has a map.
+    """
+    try:
+        return run()
+    except Exception as exc:  # any failure only leaves the second opinion out
+        warnings.warn(
+            f"{what} failed ({type(exc).__name__}: {exc}); {instead}", ShapeWarning, stacklevel=3
+        )
+        return None
+
+
+def _two_way_verdict(
+    pb: Problem, orient: OrientationTest, forward: np.ndarray, back: Match | None
+) -> Verdict | None:
+    """:func:`hkmatch.twoway.judge` of the two runs' maps when they disagree, else None."""
+    if back is None or agreement(pb.src, forward, back.map) >= AGREEMENT:
+        return None
+    return judge(pb.src, pb.tgt, forward, back.map, orient, (pb.ss, pb.ts))
 
 
 def _chosen(found: Search, best: Candidate) -> tuple[np.ndarray, float, str, np.ndarray | None]:
@@ -534,19 +626,15 @@ def _mirror(shape: Shape, opt: MatchOptions) -> np.ndarray | None:
     or when the self-match fails: the twins are a second chance, so the pair goes on
     without them (with a :class:`ShapeWarning` naming the error).
     """
-    key = f"mirror:{dataclasses.replace(opt, threads=None)!r}"
+    # symmetry() has no step 9, so neither threads nor two_way changes its map
+    key = f"mirror:{dataclasses.replace(opt, threads=None, two_way=False)!r}"
     if key not in shape._derived:
-        try:
-            m = symmetry(shape, options=opt)
-            shape._derived[key] = m.map if m.orientation < 0 else None
-        except Exception as exc:  # any failure only leaves the twins out
-            warnings.warn(
-                f"{shape.name}: the intrinsic symmetry for the choice's mirror twins failed "
-                f"({type(exc).__name__}: {exc}); the pair is chosen without them",
-                ShapeWarning,
-                stacklevel=2,
-            )
-            shape._derived[key] = None
+        m = _or_warn(
+            lambda: symmetry(shape, options=opt),
+            f"{shape.name}: the intrinsic symmetry for the choice's mirror twins",
+            "the pair is chosen without them",
+        )
+        shape._derived[key] = m.map if m is not None and m.orientation < 0 else None
     return shape._derived[key]  # type: ignore[no-any-return]
 
 

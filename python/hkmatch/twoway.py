@@ -1,0 +1,145 @@
+"""Two-way check: the pair matched back, and the answer both shapes agree on.
+
+Step 9 of :func:`hkmatch.match`.  The search and the choice are not symmetric in the
+two shapes (the energy sums over the source, the landmark sets spread over the
+source's features, the tests read the source's points), so on a pair whose choice
+is close the pipeline run from the target back to the source can find the right
+map where the forward run kept a part swap or a front/back-turned body, and the
+other way round.  Both runs are complete pipelines; when the backward map, read
+forward, sends most of the source back where it started (:func:`agreement`), the
+forward map stands.  When the two disagree, each answer is judged in both
+directions, by the measures that see what the other misses: the curvature error
+(:class:`hkmatch.choice.CurvatureTest`: a region turned front to back carries
+other curvature) and the geodesic distortion
+(:func:`hkmatch.choice.geodesic_distortion`: a swapped arm stretches the
+distances to the rest of the body), each summed over the map and its inverse,
+and their product (both are relative measures, so the product weighs a relative
+gain in one against a relative loss in the other).  A map whose orientation score
+falls short of :data:`hkmatch.choice.ORIENTATION_BAR` of the other's in either
+direction is not preferred (a mirror image keeps both curvature and distances).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from . import _threads
+from .choice import (
+    ORIENTATION_BAR,
+    CurvatureTest,
+    OrientationTest,
+    _distortion_points,
+    _distortions,
+)
+from .shape import Shape, Spectrum
+
+__all__ = ["AGREEMENT", "AGREEMENT_RADIUS", "Verdict", "agreement", "inverse", "judge"]
+
+#: a source vertex comes back when the backward map of its forward image lies within
+#: this many sqrt(area) of it (a hand's width on a body: the refined maps' own error
+#: is below a tenth of it, a swapped or turned part lies much farther)
+AGREEMENT_RADIUS = 0.05
+#: the two runs agree when at least this fraction of the source comes back (measured
+#: on the four sets: pairs whose two runs are both right 0.87-0.98, a part swapped or
+#: turned by one of them 0.0-0.72)
+AGREEMENT = 0.8
+
+
+def agreement(source: Shape, forward: np.ndarray, backward: np.ndarray) -> float:
+    """Fraction of the referenced source vertices that ``backward ∘ forward`` returns.
+
+    ``forward`` maps source to target vertex ids, ``backward`` target to source (-1:
+    unmapped, which never returns); returned means within :data:`AGREEMENT_RADIUS`
+    sqrt(area) in space, on the area-normalised source.
+    """
+    x = np.flatnonzero(source.referenced)
+    if x.size == 0:
+        return 0.0
+    y = forward[x]
+    back = np.where(y >= 0, backward[np.maximum(y, 0)], -1)
+    ok = back >= 0
+    V = source.V_normalized
+    d = np.full(x.size, np.inf)
+    d[ok] = np.linalg.norm(V[x[ok]] - V[back[ok]], axis=1)
+    return float(np.mean(d <= AGREEMENT_RADIUS))
+
+
+def inverse(source: Shape, target: Shape, image: np.ndarray) -> np.ndarray:
+    """A target → source vertex map from the source → target map ``image``.
+
+    Every referenced target vertex takes a source vertex whose image is nearest to it
+    in space (the lowest id among images at the same vertex); unreferenced target
+    vertices get -1.
+    """
+    out = np.full(target.n_vertices, -1, dtype=np.int64)
+    x = np.flatnonzero(image >= 0)
+    if x.size == 0:
+        return out
+    y = np.flatnonzero(target.referenced)
+    V = target.V_normalized
+    _, j = cKDTree(V[image[x]]).query(V[y], workers=_threads.current() or -1)
+    out[y] = x[j]
+    return out
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """The two-way judgement of a disagreeing pair.
+
+    ``backward`` is True when the backward run's map wins; ``ratio`` is the losing
+    map's score over the winner's (>= 1); ``scores`` are the forward and backward
+    maps' products of curvature and distortion sums, ``orientations`` their worse
+    orientation score of the two directions.
+    """
+
+    backward: bool
+    ratio: float
+    scores: tuple[float, float]
+    orientations: tuple[float, float]
+
+
+def judge(
+    source: Shape,
+    target: Shape,
+    forward: np.ndarray,
+    backward: np.ndarray,
+    orient: OrientationTest,
+    spectra: tuple[Spectrum, Spectrum],
+) -> Verdict:
+    """Which of two disagreeing maps of a pair both shapes agree on better.
+
+    ``forward`` (source → target) and ``backward`` (target → source) are the two
+    runs' maps; ``orient`` is the forward orientation test and ``spectra`` the two
+    shapes' spectra (for the curvature time).  Each map is read in both directions
+    (its inverse by :func:`inverse`) and scored by the product of its curvature
+    errors' sum and its geodesic distortions' sum; the lower wins, unless its
+    orientation (the lower of its two directions') is below :data:`ORIENTATION_BAR`
+    of the other's.
+    """
+    back_orient = OrientationTest(target, source)
+    f_inv = inverse(source, target, forward)  # target -> source
+    b_inv = inverse(target, source, backward)  # source -> target
+    c_st = CurvatureTest(source, target, spectra[0])
+    c_ts = CurvatureTest(target, source, spectra[1])
+    d_st = _distortions(source, target, [forward, b_inv], _distortion_points(orient))
+    d_ts = _distortions(target, source, [f_inv, backward], _distortion_points(back_orient))
+    curv = (c_st.score(forward) + c_ts.score(f_inv), c_st.score(b_inv) + c_ts.score(backward))
+    dist = (d_st[0] + d_ts[0], d_st[1] + d_ts[1])
+    scores = (curv[0] * dist[0], curv[1] * dist[1])
+    o_f = min(orient.score(forward[orient.query]), back_orient.score(f_inv[back_orient.query]))
+    o_b = min(orient.score(b_inv[orient.query]), back_orient.score(backward[back_orient.query]))
+    won = scores[1] < scores[0]
+    if won and o_b < ORIENTATION_BAR * o_f:
+        won = False
+    elif not won and o_f < ORIENTATION_BAR * o_b:
+        won = True
+    lo, hi = sorted(scores)
+    return Verdict(
+        backward=bool(won),
+        ratio=float(hi / lo) if lo > 0 else float("inf"),
+        scores=(float(scores[0]), float(scores[1])),
+        orientations=(float(o_f), float(o_b)),
+    )

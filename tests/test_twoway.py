@@ -1,0 +1,194 @@
+"""Step 9, the two-way check: agreement, inverse maps, the judgement, and match()."""
+
+from __future__ import annotations
+
+import hkmatch
+import numpy as np
+from conftest import K_FIGURE, mirror_ids, permuted_copy, random_rotation
+from hkmatch import Shape
+from hkmatch.choice import OrientationTest
+from hkmatch.twoway import AGREEMENT, agreement, inverse, judge
+from scipy.spatial import cKDTree
+
+
+def _pair(mirror_shape, seed=5):
+    """A fresh copy of the mirror fixture and a permuted copy of it: (source, target, truth)."""
+    source = Shape(mirror_shape.V, mirror_shape.F)  # the fixture's spectra stay as they are
+    V2, F2, truth = permuted_copy(source.V, source.F, seed=seed)
+    return source, Shape(V2, F2, name="permuted mirror"), truth
+
+
+def _turned(source: Shape, truth: np.ndarray, degrees: float) -> np.ndarray:
+    """The true map after turning the source about its z axis: smooth, orientation
+    preserving and wrong (every vertex takes the true image of the vertex nearest to
+    its turned position)."""
+    a = np.radians(degrees)
+    R = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    c = source.V.mean(axis=0)
+    _, j = cKDTree(source.V).query((source.V - c) @ R.T + c)
+    return truth[j]  # type: ignore[no-any-return]
+
+
+def test_inverse_of_a_bijection_is_its_inverse(mirror_shape):
+    source, target, truth = _pair(mirror_shape)
+    back = inverse(source, target, truth)
+    assert np.array_equal(back[truth], np.arange(source.n_vertices))
+    # an unmapped source vertex is nobody's preimage; unreferenced target vertices get -1
+    partial = truth.copy()
+    partial[7] = -1
+    assert 7 not in inverse(source, target, partial)
+
+
+def test_agreement_counts_the_vertices_that_come_back(mirror_shape):
+    source, target, truth = _pair(mirror_shape)
+    back = inverse(source, target, truth)
+    assert agreement(source, truth, back) == 1.0
+    # half the source sent to its mirror image and back again by the true inverse
+    mirror = mirror_ids(source.V, 0)
+    half = source.V[:, 0] > np.median(source.V[:, 0]) + 0.1
+    folded = np.where(half, truth[mirror], truth)
+    got = agreement(source, folded, back)
+    assert abs(got - (1 - half.mean())) < 0.02
+    assert got < AGREEMENT
+    # a vertex whose image is unmapped backwards does not come back
+    lost = back.copy()
+    lost[truth[:10]] = -1
+    assert agreement(source, truth, lost) == 1.0 - 10 / source.n_vertices
+
+
+def test_judge_keeps_the_true_map_and_takes_it_from_either_side(mirror_shape):
+    """The true map against a turned one, each way round: the true map wins by both
+    measures, whichever run found it, and the ratio says by how much."""
+    source, target, truth = _pair(mirror_shape)
+    k = K_FIGURE
+    spectra = (source.spectrum(k), target.spectrum(k))
+    orient = OrientationTest(source, target)
+    wrong = _turned(source, truth, 40.0)
+    true_back, wrong_back = inverse(source, target, truth), inverse(source, target, wrong)
+    assert agreement(source, truth, wrong_back) < AGREEMENT
+
+    v = judge(source, target, truth, wrong_back, orient, spectra)
+    assert not v.backward
+    assert v.scores[0] < v.scores[1] and v.ratio == v.scores[1] / v.scores[0] > 1.5
+    assert min(v.orientations) > 0.5  # both orientation preserving: the product decided
+
+    v = judge(source, target, wrong, true_back, orient, spectra)
+    assert v.backward
+    assert v.scores[1] < v.scores[0] and v.ratio > 1.5
+
+
+def test_judge_does_not_prefer_a_mirror_image(mirror_shape):
+    """A mirror image keeps curvature and distances (the shape's own symmetry): the
+    exact mirror image scores below a slightly noisy true map, and only the
+    orientation keeps it out, whichever run found it."""
+    source, target, truth = _pair(mirror_shape)
+    k = K_FIGURE
+    spectra = (source.spectrum(k), target.spectrum(k))
+    orient = OrientationTest(source, target)
+    mirrored = truth[mirror_ids(source.V, 0)]
+    # the true map with every 10th vertex sent to the image of a neighbour
+    nbr = source.adjacency().tocsr()
+    noisy = truth.copy()
+    for x in range(0, source.n_vertices, 10):
+        noisy[x] = truth[nbr.indices[nbr.indptr[x]]]
+    v = judge(source, target, noisy, inverse(source, target, mirrored), orient, spectra)
+    assert v.scores[1] < v.scores[0]  # the product alone would take the mirror image
+    assert not v.backward
+    assert v.orientations[0] > 0.9 and v.orientations[1] < -0.9
+    v = judge(source, target, mirrored, inverse(source, target, noisy), orient, spectra)
+    assert v.scores[0] < v.scores[1]
+    assert v.backward
+    assert v.orientations[1] > 0.9 and v.orientations[0] < -0.9
+
+
+def test_match_takes_the_run_back_when_the_forward_map_went_wrong(monkeypatch, mirror_shape):
+    """The forward run's map replaced by a turned one (its last step): the run back
+    disagrees, wins the judgement, and its map read forward is the result."""
+    import hkmatch.matching as hm
+
+    source, target, truth = _pair(mirror_shape, seed=11)
+    wrong = _turned(source, truth, 40.0)
+    real = hm.rescue
+    calls = []
+
+    def forward_goes_wrong(pb, ch, orient, full_map, refine):
+        calls.append(pb.src)
+        out = real(pb, ch, orient, full_map, refine)
+        if pb.src is source:  # the forward run only
+            full_map[:] = wrong
+            return None
+        return out
+
+    monkeypatch.setattr(hm, "rescue", forward_goes_wrong)
+    m = hkmatch.match(source, target, k=K_FIGURE)
+    assert calls == [source, target]  # both runs, forward first
+    assert m.origin == "reverse"
+    assert np.mean(m.map == truth) > 0.95
+    assert m.orientation > 0.9
+    assert m.runner_up_ratio > 1.5
+    assert "two-way check" in m.timings and m.params["two_way"] is True
+    # the landmarks are the run back's, source ids first, and valid on the two shapes
+    assert m.landmarks.shape[1] == 2
+    assert np.all(m.landmarks[:, 0] < source.n_vertices)
+    assert np.all(m.landmarks[:, 1] < target.n_vertices)
+    assert np.mean(truth[m.landmarks[:, 0]] == m.landmarks[:, 1]) >= 0.5
+
+    calls.clear()
+    m = hkmatch.match(source, target, k=K_FIGURE, two_way=False)
+    assert calls == [source]  # no run back
+    assert np.array_equal(m.map, wrong) and m.origin == "landmarks"
+    assert "two-way check" not in m.timings and m.params["two_way"] is False
+
+
+def test_two_runs_that_agree_leave_the_forward_map(monkeypatch, mirror_shape):
+    """The usual case: the run back agrees, nothing is judged, the forward map stands."""
+    import hkmatch.matching as hm
+
+    source, target, truth = _pair(mirror_shape, seed=13)
+    judged = []
+    monkeypatch.setattr(hm, "judge", lambda *a: judged.append(a) or None)
+    m = hkmatch.match(source, target, k=K_FIGURE)
+    plain = hkmatch.match(source, target, k=K_FIGURE, two_way=False)
+    assert judged == []
+    assert np.array_equal(m.map, plain.map) and m.origin == plain.origin
+    assert m.runner_up_ratio == plain.runner_up_ratio
+    assert np.mean(m.map == truth) > 0.95
+
+
+def test_symmetry_and_given_landmarks_make_no_run_back(mirror_shape):
+    """The self-match of symmetry() and a match from given landmarks have no step 9."""
+    source, target, truth = _pair(mirror_shape, seed=17)
+    s = hkmatch.symmetry(source, k=K_FIGURE)
+    assert "two-way check" not in s.timings
+    lm = np.array([[i, truth[i]] for i in (0, 100, 200, 300)])
+    m = hkmatch.match(source, target, landmarks=lm, k=K_FIGURE)
+    assert "two-way check" not in m.timings
+    # a rotated, scaled copy is still matched the same either way (the check changes
+    # nothing where both runs are right)
+    V = source.V @ random_rotation(3).T * 2.0
+    moved = Shape(V, source.F)
+    a = hkmatch.match(source, moved, k=K_FIGURE)
+    assert np.mean(a.map == np.arange(source.n_vertices)) > 0.95
+
+
+def test_a_failed_match_back_keeps_the_forward_map_with_a_warning(monkeypatch, mirror_shape):
+    """The run back fails (the search finds no landmark set from the target's side, an
+    eigensolver breaks down): the forward map stands, and a ShapeWarning names the
+    error."""
+    import hkmatch.matching as hm
+    import pytest
+
+    source, target, truth = _pair(mirror_shape, seed=19)
+    plain = hkmatch.match(source, target, k=K_FIGURE, two_way=False)
+    real = hm._match
+
+    def failing_back(src, tgt, *args):
+        if src is target:
+            raise hkmatch.InputError("no candidate landmark sets; give `landmarks` explicitly")
+        return real(src, tgt, *args)
+
+    monkeypatch.setattr(hm, "_match", failing_back)
+    with pytest.warns(hkmatch.ShapeWarning, match=r"match back .* failed \(InputError: no cand"):
+        m = hkmatch.match(source, target, k=K_FIGURE)
+    assert np.array_equal(m.map, plain.map) and m.origin == plain.origin
+    assert "two-way check" in m.timings
