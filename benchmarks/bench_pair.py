@@ -20,9 +20,14 @@ default) against every iteration searching (``refine.LOCAL_FROM`` out of reach, 
 oracle), alternated ``--repeat`` times on the same two cached shapes, with the
 medians of the refinement stage and of the pair and their ratios.
 
+``--ab-two-way``: the pair without the two-way check (``two_way=False``: the forward
+run alone) against the default (step 9: the run back, and the judgement when the two
+disagree), alternated ``--repeat`` times on the same two cached shapes, with the pair's
+medians and their ratio: what step 9 costs.
+
     python benchmarks/bench_pair.py [--data $HKMATCH_DATA/scape] [--source mesh000]
                                     [--target mesh037] [--repeat 3] [--threads N]
-                                    [--ab-local]
+                                    [--ab-local] [--ab-two-way]
 """
 
 from __future__ import annotations
@@ -43,6 +48,7 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--ab-local", action="store_true", help="A/B of the local iterations")
+    ap.add_argument("--ab-two-way", action="store_true", help="A/B of the two-way check")
     args = ap.parse_args()
 
     import hkmatch
@@ -70,6 +76,7 @@ def main() -> None:
         cached = [run(cache) for _ in range(args.repeat)]
         kept = _kept(paths, cache, args.repeat, args.threads)
         ab = _ab_local(paths, cache, args.repeat, args.threads) if args.ab_local else None
+        ab2 = _ab_two_way(paths, cache, args.repeat, args.threads) if args.ab_two_way else None
     med_e2e = statistics.median(e2e)
     med_cached = statistics.median(c[0] for c in cached)
     n = first.n_vertices
@@ -103,6 +110,12 @@ def main() -> None:
             f"refinement {r_s:.2f} -> {r_l:.2f} s ({r_l / r_s:.2f}x), "
             f"pair {t_s:.2f} -> {t_l:.2f} s ({t_l / t_s:.2f}x) "
             "(every iteration searching -> default)"
+        )
+    if ab2 is not None:
+        one, two = ab2
+        print(
+            f"two-way check, {args.repeat} alternated runs on the same cached shapes: "
+            f"pair {one:.2f} -> {two:.2f} s ({two / one:.2f}x) (two_way=False -> default)"
         )
 
 
@@ -144,6 +157,21 @@ def _ab_local(
         return statistics.median(r[0] for r in rows), statistics.median(r[1] for r in rows)
 
     return med(runs[False]), med(runs[True])
+
+
+def _ab_two_way(paths: list, cache: str, repeat: int, threads: int | None) -> tuple[float, float]:
+    """Median seconds per pair without step 9 (``two_way=False``), then with it."""
+    import hkmatch
+
+    s, t = (hkmatch.Shape.load(p, cache_dir=cache) for p in paths)
+    hkmatch.match(s, t, threads=threads)  # the shape-only parts, as in a batch
+    runs: dict[bool, list[float]] = {False: [], True: []}
+    for _ in range(repeat):
+        for two_way in (False, True):
+            t0 = time.perf_counter()
+            hkmatch.match(s, t, threads=threads, two_way=two_way)
+            runs[two_way].append(time.perf_counter() - t0)
+    return statistics.median(runs[False]), statistics.median(runs[True])
 
 
 if __name__ == "__main__":
