@@ -43,8 +43,8 @@ __all__ = ["AGREEMENT", "AGREEMENT_RADIUS", "Verdict", "agreement", "inverse", "
 #: is below a tenth of it, a swapped or turned part lies much farther)
 AGREEMENT_RADIUS = 0.05
 #: the two runs agree when at least this fraction of the source comes back (measured
-#: on the four sets: pairs whose two runs are both right 0.87-0.98, a part swapped or
-#: turned by one of them 0.0-0.72)
+#: on the four sets and on SCAPE with holes: pairs whose two runs are both right
+#: 0.87-1.00, a part swapped or turned by one of them 0.0-0.79)
 AGREEMENT = 0.8
 
 
