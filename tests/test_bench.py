@@ -105,14 +105,16 @@ def test_run_benchmark_writes_results_summary_and_curve(tmp_path):
     r0 = got[0]
     for key in (
         "source target dataset n_points mean median frac_below sym_mean flipped landmarks "
-        "energy runner_up_ratio orientation timings seconds"
+        "energy runner_up_ratio orientation agreement timings seconds"
     ).split():
         assert key in r0
+    assert r0["agreement"] is None  # the stand-in has no two-way check
     assert r0["dataset"] == "scape" and r0["n_points"] == 64 and r0["mean"] < 0.05
     assert not r0["flipped"] and got[2]["flipped"] and got[2]["mean"] > 0.1
     assert {"load", "match", "evaluate", "search"} <= set(r0["timings"])
     summary = (out / "summary.md").read_text()
     assert "hkmatch" in summary and "BIM (published) | 2 | 0.060" in summary
+    assert "| from | two-way agreement | s |" in summary
     assert "HKM-1 (published) | 1 | 0.300" in summary
     assert (out / "curve.png").stat().st_size > 1000
 

@@ -117,6 +117,8 @@ def test_match_npy_and_json(meshes, tmp_path, capsys):
     # is written as null; a ratio is >= 1 by definition
     assert r["energy"] >= 0
     assert r["runner_up_ratio"] is None or r["runner_up_ratio"] >= 1
+    # the two runs of step 9 agree on this exact copy
+    assert 0.8 <= r["agreement"] <= 1
     assert r["params"]["k"] == int(K_CLI) and r["params"]["n_times"] == 8
     assert "total" in r["timings"]
     assert r["versions"]["hkmatch"] == hkmatch.__version__
@@ -175,6 +177,8 @@ def test_demo_prints_fractions(capsys):
     assert "exact vertex" in out
     assert "geodesic error<=0.01" in out and "geodesic error<=0.05" in out
     assert "timings (s):" in out
+    agree = [ln for ln in out.splitlines() if "two-way agreement" in ln]
+    assert len(agree) == 1 and 0.8 <= float(agree[0].split()[-1]) <= 1
     fractions = [
         float(line.split()[-1].rstrip("%"))
         for line in out.splitlines()

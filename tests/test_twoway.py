@@ -123,6 +123,8 @@ def test_match_takes_the_run_back_when_the_forward_map_went_wrong(monkeypatch, m
     m = hkmatch.match(source, target, k=K_FIGURE)
     assert calls == [source, target]  # both runs, forward first
     assert m.origin == "reverse"
+    # the two runs disagreed: the turned map's vertices do not come back
+    assert 0 <= m.agreement < AGREEMENT
     assert np.mean(m.map == truth) > 0.95
     assert m.orientation > 0.9
     assert m.runner_up_ratio > 1.5
@@ -138,6 +140,7 @@ def test_match_takes_the_run_back_when_the_forward_map_went_wrong(monkeypatch, m
     assert calls == [source]  # no run back
     assert np.array_equal(m.map, wrong) and m.origin == "landmarks"
     assert "two-way check" not in m.timings and m.params["two_way"] is False
+    assert np.isnan(m.agreement)
 
 
 def test_two_runs_that_agree_leave_the_forward_map(monkeypatch, mirror_shape):
@@ -152,6 +155,10 @@ def test_two_runs_that_agree_leave_the_forward_map(monkeypatch, mirror_shape):
     assert judged == []
     assert np.array_equal(m.map, plain.map) and m.origin == plain.origin
     assert m.runner_up_ratio == plain.runner_up_ratio
+    # what was measured, and the same as the function on the two runs' maps
+    back = hkmatch.match(target, source, k=K_FIGURE, two_way=False)
+    assert m.agreement == agreement(source, plain.map, back.map) >= AGREEMENT
+    assert np.isnan(plain.agreement)
     assert np.mean(m.map == truth) > 0.95
 
 
@@ -159,10 +166,10 @@ def test_symmetry_and_given_landmarks_make_no_run_back(mirror_shape):
     """The self-match of symmetry() and a match from given landmarks have no step 9."""
     source, target, truth = _pair(mirror_shape, seed=17)
     s = hkmatch.symmetry(source, k=K_FIGURE)
-    assert "two-way check" not in s.timings
+    assert "two-way check" not in s.timings and np.isnan(s.agreement)
     lm = np.array([[i, truth[i]] for i in (0, 100, 200, 300)])
     m = hkmatch.match(source, target, landmarks=lm, k=K_FIGURE)
-    assert "two-way check" not in m.timings
+    assert "two-way check" not in m.timings and np.isnan(m.agreement)
     # a rotated, scaled copy is still matched the same either way (the check changes
     # nothing where both runs are right)
     V = source.V @ random_rotation(3).T * 2.0
@@ -191,4 +198,4 @@ def test_a_failed_match_back_keeps_the_forward_map_with_a_warning(monkeypatch, m
     with pytest.warns(hkmatch.ShapeWarning, match=r"match back .* failed \(InputError: no cand"):
         m = hkmatch.match(source, target, k=K_FIGURE)
     assert np.array_equal(m.map, plain.map) and m.origin == plain.origin
-    assert "two-way check" in m.timings
+    assert "two-way check" in m.timings and np.isnan(m.agreement)

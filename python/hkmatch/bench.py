@@ -454,9 +454,9 @@ def _summary_md(rows: list[dict[str, Any]], ref_rows: list[dict[str, Any]] | Non
         lines.append("")
         lines.append(
             "| source | target | mean | median | frac < 0.25 | sym mean | flipped "
-            "| runner-up ratio | orientation | from | s |"
+            "| runner-up ratio | orientation | from | two-way agreement | s |"
         )
-        lines.append("|---|---|---|---|---|---|---|---|---|---|---|")
+        lines.append("|---|---|---|---|---|---|---|---|---|---|---|---|")
         for r in rs:
             fb = (r.get("frac_below") or {}).get("0.25")
             lines.append(
@@ -464,7 +464,7 @@ def _summary_md(rows: list[dict[str, Any]], ref_rows: list[dict[str, Any]] | Non
                 f"{_fmt(r.get('median'))} | {_fmt(fb)} | {_fmt(r.get('sym_mean'))} | "
                 f"{'yes' if r.get('flipped') else 'no'} | {_fmt(r.get('runner_up_ratio'))} | "
                 f"{_fmt(r.get('orientation'), 2)} | {r.get('origin', '')} | "
-                f"{_fmt(r.get('seconds'), 1)} |"
+                f"{_fmt(r.get('agreement'), 2)} | {_fmt(r.get('seconds'), 1)} |"
             )
         lines.append("")
     return "\n".join(lines)

@@ -167,6 +167,7 @@ def _report(m: Any, args: argparse.Namespace, extra: dict[str, Any]) -> dict[str
         "energy": None if not np.isfinite(m.energy) else m.energy,
         "runner_up_ratio": None if not np.isfinite(m.runner_up_ratio) else m.runner_up_ratio,
         "orientation": None if not np.isfinite(m.orientation) else m.orientation,
+        "agreement": None if not np.isfinite(m.agreement) else m.agreement,
         "timings": m.timings,
         "params": m.params,
         "times": m.times.tolist(),
@@ -270,7 +271,11 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         f"vertices (target permuted, rotated, scaled), seed {args.seed}"
     )
     print(f"  landmarks            {m.landmarks.tolist()}   (from {m.origin})")
-    print(f"  runner-up ratio      {m.runner_up_ratio:.3f}   orientation {m.orientation:+.2f}")
+    agree = f"{m.agreement:.2f}" if np.isfinite(m.agreement) else "n/a"
+    print(
+        f"  runner-up ratio      {m.runner_up_ratio:.3f}   orientation {m.orientation:+.2f}   "
+        f"two-way agreement {agree}"
+    )
     print(f"  exact vertex         {np.mean(m.map == pair.truth):7.1%}")
     print(f"  geodesic error<=0.01 {np.mean(err <= 0.01):7.1%}")
     print(f"  geodesic error<=0.05 {np.mean(err <= 0.05):7.1%}")

@@ -110,6 +110,16 @@ class Match:
         pool reverses the orientation), ``"reverse"`` (the pair matched from the
         target back, read forward: the two-way check of step 9 preferred it) or
         ``"given"`` (``landmarks`` were passed).
+    agreement : float
+        The two-way check's agreement (step 9, :func:`hkmatch.twoway.agreement`):
+        the fraction of the source that the forward run's map followed by the run
+        back's returns within ``AGREEMENT_RADIUS`` (0.05) sqrt(area) of where it
+        started.  At least ``AGREEMENT`` (0.8): the two runs agreed and the map is
+        the forward run's (pairs whose runs were both right measured 0.87-1.00);
+        below: they disagreed, the map is the one the judgement preferred, and the
+        pair deserves a look (wrong maps measured 0.0-0.79).  NaN when step 9 did
+        not run (``two_way=False``, given landmarks, ``refine=False``, a
+        self-match, or a run back that failed).
     """
 
     map: np.ndarray
@@ -124,6 +134,7 @@ class Match:
     timings: dict = field(default_factory=dict)
     params: dict = field(default_factory=dict)
     origin: str = "landmarks"
+    agreement: float = float("nan")
 
     def __repr__(self) -> str:
         lm = ", ".join(f"({p}, {q})" for p, q in self.landmarks.tolist())
@@ -456,6 +467,7 @@ def _match(
     ratio = float("nan")
     origin = "landmarks" if auto else "given"
     sample = None
+    agree = float("nan")
     if lm_user is None:
         found = search(
             pb,
@@ -526,7 +538,9 @@ def _match(
         if _two_way(opt, auto, src, tgt):
             with prog.stage("two-way check"):
                 back = _two_way_back(src, tgt, opt)
-                verdict = _two_way_verdict(pb, orient, full_map, back)
+                if back is not None:
+                    agree = agreement(src, full_map, back.map)
+                verdict = _two_way_verdict(pb, orient, full_map, back, agree)
                 if verdict is not None and verdict.backward and back is not None:
                     # the backward run's refined map read forward (refined forward
                     # again from there, without that run's orientation term, it came
@@ -555,6 +569,7 @@ def _match(
         timings=timings,
         params=opt.params(len(pb.times), not auto),
         origin=origin,
+        agreement=agree,
     )
 
 
@@ -598,10 +613,14 @@ def _or_warn(run: Callable[[], _T], what: str, instead: str) -> _T | None:
 
 
 def _two_way_verdict(
-    pb: Problem, orient: OrientationTest, forward: np.ndarray, back: Match | None
+    pb: Problem, orient: OrientationTest, forward: np.ndarray, back: Match | None, agree: float
 ) -> Verdict | None:
-    """:func:`hkmatch.twoway.judge` of the two runs' maps when they disagree, else None."""
-    if back is None or agreement(pb.src, forward, back.map) >= AGREEMENT:
+    """:func:`hkmatch.twoway.judge` of the two runs' maps when they disagree, else None.
+
+    They disagree when ``agree`` (their :func:`hkmatch.twoway.agreement`) is below
+    ``AGREEMENT``.
+    """
+    if back is None or agree >= AGREEMENT:
         return None
     return judge(pb.src, pb.tgt, forward, back.map, orient, (pb.ss, pb.ts))
 
