@@ -115,9 +115,10 @@ class Match:
         the fraction of the source that the forward run's map followed by the run
         back's returns within ``AGREEMENT_RADIUS`` (0.05) sqrt(area) of where it
         started.  At least ``AGREEMENT`` (0.8): the two runs agreed and the map is
-        the forward run's (pairs whose runs were both right measured 0.87-1.00);
-        below: they disagreed, the map is the one the judgement preferred, and the
-        pair deserves a look (wrong maps measured 0.0-0.79).  NaN when step 9 did
+        the forward run's (the agreeing pairs of the four benchmark sets measured
+        0.82-1.00); below: they disagreed, the map is the one the judgement
+        preferred, and the pair deserves a look (the judged pairs of those sets
+        measured 0.48-0.79).  NaN when step 9 did
         not run (``two_way=False``, given landmarks, ``refine=False``, a
         self-match, or a run back that failed).
     """

@@ -43,8 +43,8 @@ __all__ = ["AGREEMENT", "AGREEMENT_RADIUS", "Verdict", "agreement", "inverse", "
 #: is below a tenth of it, a swapped or turned part lies much farther)
 AGREEMENT_RADIUS = 0.05
 #: the two runs agree when at least this fraction of the source comes back (measured
-#: on the four sets and on SCAPE with holes: pairs whose two runs are both right
-#: 0.87-1.00, a part swapped or turned by one of them 0.0-0.79)
+#: on the four sets: the 255 agreeing pairs 0.82-1.00, the 12 judged ones 0.48-0.79;
+#: SCAPE with holes, a forward map with a part swapped or turned 0.35-0.36)
 AGREEMENT = 0.8
 
 
