@@ -43,7 +43,7 @@ from .propagation import Problem, both_spectra, pointwise, residuals
 from .refine import OrientationTerm, read_rows, refine_map
 from .search import CANDIDATE_DTYPE, Search, search, solution_dtype
 from .shape import InputError, Shape, ShapeWarning, as_shape
-from .twoway import AGREEMENT, Verdict, agreement, inverse, judge
+from .twoway import AGREEMENT, agreement, inverse, judge
 
 __all__ = ["Match", "MatchOptions", "match", "symmetry"]
 
@@ -441,8 +441,19 @@ def match(
 
 
 def _match(
-    source: Any, target: Any, landmarks: Any, opt: MatchOptions, progress: bool, t_start: float
+    source: Any,
+    target: Any,
+    landmarks: Any,
+    opt: MatchOptions,
+    progress: bool,
+    t_start: float,
+    orient: OrientationTest | None = None,
 ) -> Match:
+    """:func:`match` of shapes or paths.
+
+    ``orient``, when given, is the pair's :class:`OrientationTest` already built (the
+    run back of step 9 shares its own with the judgement).
+    """
     from ._progress import Progress
 
     auto = landmarks is None
@@ -462,7 +473,7 @@ def _match(
             both_spectra(src, tgt, kr)
         pb = Problem(src, tgt, opt.k, opt.n_times, opt.times)
     with prog.stage("orientation setup"):
-        orient = OrientationTest(src, tgt)
+        orient = OrientationTest(src, tgt) if orient is None else orient
     cands = np.zeros(0, dtype=CANDIDATE_DTYPE)
     sols = np.zeros(0, dtype=solution_dtype(2))
     ratio = float("nan")
@@ -538,20 +549,23 @@ def _match(
                 chosen, energy = _implied(pb, chosen, full_map, sample, threads)
         if _two_way(opt, auto, src, tgt):
             with prog.stage("two-way check"):
-                back = _two_way_back(src, tgt, opt)
-                if back is not None:
+                ran = _two_way_back(src, tgt, opt)
+                if ran is not None:
+                    back, back_orient = ran
                     agree = agreement(src, full_map, back.map)
-                verdict = _two_way_verdict(pb, orient, full_map, back, agree)
-                if verdict is not None and verdict.backward and back is not None:
-                    # the backward run's refined map read forward (refined forward
-                    # again from there, without that run's orientation term, it came
-                    # out less accurate: SCAPE mesh007 -> mesh019 0.025 -> 0.030)
-                    full_map = inverse(tgt, src, back.map)
-                    chosen = back.landmarks[:, ::-1].copy()
-                    energy = float(pb.energies(chosen[None], None, threads)[0])
-                    origin, ratio = "reverse", verdict.ratio
-                elif verdict is not None:
-                    ratio = verdict.ratio if np.isnan(ratio) else min(ratio, verdict.ratio)
+                    if agree < AGREEMENT:  # the two runs disagree: judge them
+                        v = judge(src, tgt, full_map, back.map, orient, (pb.ss, pb.ts), back_orient)
+                        if v.backward:
+                            # the backward run's refined map read forward (refined
+                            # forward again from there, without that run's orientation
+                            # term, it came out less accurate: SCAPE mesh007 -> mesh019
+                            # 0.025 -> 0.030)
+                            full_map = inverse(tgt, src, back.map)
+                            chosen = back.landmarks[:, ::-1].copy()
+                            energy = float(pb.energies(chosen[None], None, threads)[0])
+                            origin, ratio = "reverse", v.ratio
+                        else:
+                            ratio = v.ratio if np.isnan(ratio) else min(ratio, v.ratio)
         full_dist[pb.s_ids] = residuals(pb, chosen, bool(opt.hks), full_map[pb.s_ids], threads)
     orientation = orient.score(full_map[orient.query])
     prog.close()
@@ -581,18 +595,26 @@ def _two_way(opt: MatchOptions, auto: bool, source: Any, target: Any) -> bool:
     )
 
 
-def _two_way_back(src: Shape, tgt: Shape, opt: MatchOptions) -> Match | None:
+def _two_way_back(
+    src: Shape, tgt: Shape, opt: MatchOptions
+) -> tuple[Match, OrientationTest] | None:
     """The pair matched from the target back to the source (steps 1-8, no step 9).
 
-    None when that run fails (with a :class:`ShapeWarning` naming the error): the run
+    With that run's :class:`OrientationTest` (target -> source, which the judgement
+    reads too).  None when that run fails (with a :class:`ShapeWarning` naming the error): the run
     back is a second opinion, so a pair the forward run matched keeps its map (the
     search can find no landmark set from one side of a mesh that it finds from the
     other, e.g. on a non-manifold bow tie).
     """
+
+    def run() -> tuple[Match, OrientationTest]:
+        t0 = time.perf_counter()
+        orient = OrientationTest(tgt, src)
+        back = _match(tgt, src, None, dataclasses.replace(opt, two_way=False), False, t0, orient)
+        return back, orient
+
     return _or_warn(
-        lambda: _match(
-            tgt, src, None, dataclasses.replace(opt, two_way=False), False, time.perf_counter()
-        ),
+        run,
         f"{tgt._label} -> {src._label}: the match back for the two-way check",
         "the forward map is kept unchecked",
     )
@@ -611,19 +633,6 @@ def _or_warn(run: Callable[[], _T], what: str, instead: str) -> _T | None:
             f"{what} failed ({type(exc).__name__}: {exc}); {instead}", ShapeWarning, stacklevel=3
         )
         return None
-
-
-def _two_way_verdict(
-    pb: Problem, orient: OrientationTest, forward: np.ndarray, back: Match | None, agree: float
-) -> Verdict | None:
-    """:func:`hkmatch.twoway.judge` of the two runs' maps when they disagree, else None.
-
-    They disagree when ``agree`` (their :func:`hkmatch.twoway.agreement`) is below
-    ``AGREEMENT``.
-    """
-    if back is None or agree >= AGREEMENT:
-        return None
-    return judge(pb.src, pb.tgt, forward, back.map, orient, (pb.ss, pb.ts))
 
 
 def _chosen(found: Search, best: Candidate) -> tuple[np.ndarray, float, str, np.ndarray | None]:

@@ -108,18 +108,21 @@ def judge(
     backward: np.ndarray,
     orient: OrientationTest,
     spectra: tuple[Spectrum, Spectrum],
+    back_orient: OrientationTest | None = None,
 ) -> Verdict:
     """Which of two disagreeing maps of a pair both shapes agree on better.
 
     ``forward`` (source → target) and ``backward`` (target → source) are the two
-    runs' maps; ``orient`` is the forward orientation test and ``spectra`` the two
-    shapes' spectra (for the curvature time).  Each map is read in both directions
+    runs' maps; ``orient`` is the forward orientation test, ``back_orient`` the
+    backward one (built when not given) and ``spectra`` the two shapes' spectra (for
+    the curvature time).  Each map is read in both directions
     (its inverse by :func:`inverse`) and scored by the product of its curvature
     errors' sum and its geodesic distortions' sum; the lower wins, unless its
     orientation (the lower of its two directions') is below :data:`ORIENTATION_BAR`
     of the other's.
     """
-    back_orient = OrientationTest(target, source)
+    if back_orient is None:
+        back_orient = OrientationTest(target, source)
     f_inv = inverse(source, target, forward)  # target -> source
     b_inv = inverse(target, source, backward)  # source -> target
     c_st = CurvatureTest(source, target, spectra[0])
