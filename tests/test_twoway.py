@@ -7,7 +7,14 @@ import numpy as np
 from conftest import K_FIGURE, mirror_ids, permuted_copy, random_rotation
 from hkmatch import Shape
 from hkmatch.choice import OrientationTest
-from hkmatch.twoway import AGREEMENT, agreement, inverse, judge
+from hkmatch.twoway import (
+    AGREEMENT,
+    COARSE_AGREEMENT,
+    agreement,
+    coarse_agreement,
+    inverse,
+    judge,
+)
 from scipy.spatial import cKDTree
 
 
@@ -54,6 +61,34 @@ def test_agreement_counts_the_vertices_that_come_back(mirror_shape):
     lost = back.copy()
     lost[truth[:10]] = -1
     assert agreement(source, truth, lost) == 1.0 - 10 / source.n_vertices
+
+
+def test_coarse_agreement_reads_the_mapped_target_vertices_only(mirror_shape):
+    """The first look of step 9: over the target vertices the run back's coarse map
+    maps (its refinement's samples), the fraction the forward map returns."""
+    source, target, truth = _pair(mirror_shape)
+    back = inverse(source, target, truth)
+    assert coarse_agreement(target, back, truth) == 1.0
+    # a sampled start map: only its mapped vertices count
+    rng = np.random.default_rng(0)
+    sampled = np.full(target.n_vertices, -1)
+    keep = rng.choice(target.n_vertices, 200, replace=False)
+    sampled[keep] = back[keep]
+    assert coarse_agreement(target, sampled, truth) == 1.0
+    assert coarse_agreement(target, back, truth, keep) == 1.0  # the same, points given
+    # a forward map sending half the source to its mirror image: those samples whose
+    # preimage lies in that half do not come back
+    mirror = mirror_ids(source.V, 0)
+    half = source.V[:, 0] > np.median(source.V[:, 0]) + 0.1
+    folded = np.where(half, truth[mirror], truth)
+    expected = 1 - np.mean(half[sampled[keep]])
+    assert abs(coarse_agreement(target, sampled, folded) - expected) < 0.02
+    assert coarse_agreement(target, sampled, folded) < COARSE_AGREEMENT
+    # an unmapped forward image never returns; no mapped vertex: 0
+    lost = truth.copy()
+    lost[sampled[keep[:20]]] = -1
+    assert coarse_agreement(target, sampled, lost) == 1.0 - 20 / 200
+    assert coarse_agreement(target, np.full(target.n_vertices, -1), truth) == 0.0
 
 
 def test_judge_keeps_the_true_map_and_takes_it_from_either_side(mirror_shape):
@@ -143,23 +178,98 @@ def test_match_takes_the_run_back_when_the_forward_map_went_wrong(monkeypatch, m
     assert np.isnan(m.agreement)
 
 
+def _refined_sources(monkeypatch):
+    """Spy on step 8: the list of the source shapes the final refinement runs for."""
+    import hkmatch.matching as hm
+
+    real, seen = hm._final_refinement, []
+
+    def spy(src, *args):
+        seen.append(src)
+        return real(src, *args)
+
+    monkeypatch.setattr(hm, "_final_refinement", spy)
+    return seen
+
+
 def test_two_runs_that_agree_leave_the_forward_map(monkeypatch, mirror_shape):
-    """The usual case: the run back agrees, nothing is judged, the forward map stands."""
+    """The usual case: the run back's coarse map agrees, so its winner is not refined,
+    nothing is judged and the forward map stands."""
     import hkmatch.matching as hm
 
     source, target, truth = _pair(mirror_shape, seed=13)
     judged = []
     monkeypatch.setattr(hm, "judge", lambda *a: judged.append(a) or None)
+    refined = _refined_sources(monkeypatch)
+    starts = []
+    real_begin = hm._begin
+
+    def begin(src, *args):
+        run = real_begin(src, *args)
+        starts.append((src, run.start.copy(), run.read))
+        return run
+
+    monkeypatch.setattr(hm, "_begin", begin)
     m = hkmatch.match(source, target, k=K_FIGURE)
+    assert judged == [] and refined == [source]  # the run back stopped before step 8
+    assert [s for s, _, _ in starts] == [source, target]
     plain = hkmatch.match(source, target, k=K_FIGURE, two_way=False)
-    assert judged == []
     assert np.array_equal(m.map, plain.map) and m.origin == plain.origin
     assert m.runner_up_ratio == plain.runner_up_ratio
-    # what was measured, and the same as the function on the two runs' maps
-    back = hkmatch.match(target, source, k=K_FIGURE, two_way=False)
-    assert m.agreement == agreement(source, plain.map, back.map) >= AGREEMENT
+    # what was measured, and the same as the function on the two maps
+    assert m.agreement == coarse_agreement(target, starts[1][1], plain.map, starts[1][2])
+    assert m.agreement >= COARSE_AGREEMENT
     assert np.isnan(plain.agreement)
     assert np.mean(m.map == truth) > 0.95
+
+
+def test_a_rescue_in_the_run_back_is_still_judged(monkeypatch, mirror_shape):
+    """The coarse maps agree, so the run back's winner is not refined: the forward map
+    read backwards stands in for its refined map, and step 8's rescue still runs on
+    it.  A candidate the rescue puts in the winner's place (here a turned map) makes
+    the runs disagree, and the judgement keeps the true forward map."""
+    import hkmatch.matching as hm
+
+    source, target, truth = _pair(mirror_shape, seed=13)
+    plain = hkmatch.match(source, target, k=K_FIGURE, two_way=False)
+    turned_back = inverse(source, target, _turned(source, truth, 40.0))
+    real, seen, judged = hm.rescue, [], []
+
+    def back_switches(pb, ch, orient, winner_map, refine):
+        if pb.src is target:
+            seen.append(winner_map.copy())
+            return ch.best, turned_back.copy(), 1.5
+        return real(pb, ch, orient, winner_map, refine)
+
+    real_judge = hm.judge
+    monkeypatch.setattr(hm, "rescue", back_switches)
+    monkeypatch.setattr(hm, "judge", lambda *a: judged.append(a) or real_judge(*a))
+    refined = _refined_sources(monkeypatch)
+    m = hkmatch.match(source, target, k=K_FIGURE)
+    assert refined == [source]  # the run back's winner was not refined
+    assert len(seen) == 1 and np.array_equal(seen[0], inverse(source, target, plain.map))
+    assert len(judged) == 1 and np.array_equal(judged[0][3], turned_back)
+    assert m.agreement == agreement(source, plain.map, turned_back) < AGREEMENT
+    assert np.array_equal(m.map, plain.map) and m.origin == plain.origin
+
+
+def test_a_coarse_disagreement_refines_the_run_back_before_judging(monkeypatch, mirror_shape):
+    """When the coarse look disagrees, the run back is refined and its refined map
+    decides: here the two refined maps agree, so the forward map stands unjudged, as
+    the full run back's verdict (the oracle of the coarse stop) would have it."""
+    import hkmatch.matching as hm
+
+    source, target, truth = _pair(mirror_shape, seed=13)
+    monkeypatch.setattr(hm, "COARSE_AGREEMENT", 1.01)  # never agrees coarsely
+    judged = []
+    monkeypatch.setattr(hm, "judge", lambda *a: judged.append(a) or None)
+    refined = _refined_sources(monkeypatch)
+    m = hkmatch.match(source, target, k=K_FIGURE)
+    assert refined == [source, target] and judged == []
+    plain = hkmatch.match(source, target, k=K_FIGURE, two_way=False)
+    back = hkmatch.match(target, source, k=K_FIGURE, two_way=False)
+    assert m.agreement == agreement(source, plain.map, back.map) >= AGREEMENT
+    assert np.array_equal(m.map, plain.map) and m.origin == plain.origin
 
 
 def test_symmetry_and_given_landmarks_make_no_run_back(mirror_shape):
@@ -187,15 +297,31 @@ def test_a_failed_match_back_keeps_the_forward_map_with_a_warning(monkeypatch, m
 
     source, target, truth = _pair(mirror_shape, seed=19)
     plain = hkmatch.match(source, target, k=K_FIGURE, two_way=False)
-    real = hm._match
+    real = hm._begin
 
     def failing_back(src, tgt, *args):
         if src is target:
             raise hkmatch.InputError("no candidate landmark sets; give `landmarks` explicitly")
         return real(src, tgt, *args)
 
-    monkeypatch.setattr(hm, "_match", failing_back)
+    monkeypatch.setattr(hm, "_begin", failing_back)
     with pytest.warns(hkmatch.ShapeWarning, match=r"match back .* failed \(InputError: no cand"):
+        m = hkmatch.match(source, target, k=K_FIGURE)
+    assert np.array_equal(m.map, plain.map) and m.origin == plain.origin
+    assert "two-way check" in m.timings and np.isnan(m.agreement)
+    monkeypatch.setattr(hm, "_begin", real)
+
+    # the run back's refinement fails, after a coarse disagreement: the same
+    monkeypatch.setattr(hm, "COARSE_AGREEMENT", 1.01)
+    final = hm._final_refinement
+
+    def failing_refinement(src, *args):
+        if src is target:
+            raise FloatingPointError("the refinement diverged")
+        return final(src, *args)
+
+    monkeypatch.setattr(hm, "_final_refinement", failing_refinement)
+    with pytest.warns(hkmatch.ShapeWarning, match=r"match back .* failed \(FloatingPointError"):
         m = hkmatch.match(source, target, k=K_FIGURE)
     assert np.array_equal(m.map, plain.map) and m.origin == plain.origin
     assert "two-way check" in m.timings and np.isnan(m.agreement)

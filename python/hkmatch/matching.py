@@ -23,7 +23,7 @@ import dataclasses
 import time
 import warnings
 from dataclasses import dataclass, field
-from typing import Any, Callable, TypeVar
+from typing import Any, Callable, NamedTuple, TypeVar
 
 import numpy as np
 
@@ -43,7 +43,15 @@ from .propagation import Problem, both_spectra, pointwise, residuals
 from .refine import OrientationTerm, read_rows, refine_map
 from .search import CANDIDATE_DTYPE, Search, search, solution_dtype
 from .shape import InputError, Shape, ShapeWarning, as_shape
-from .twoway import AGREEMENT, agreement, inverse, judge
+from .twoway import (
+    AGREEMENT,
+    COARSE_AGREEMENT,
+    Verdict,
+    agreement,
+    coarse_agreement,
+    inverse,
+    judge,
+)
 
 __all__ = ["Match", "MatchOptions", "match", "symmetry"]
 
@@ -111,14 +119,19 @@ class Match:
         target back, read forward: the two-way check of step 9 preferred it) or
         ``"given"`` (``landmarks`` were passed).
     agreement : float
-        The two-way check's agreement (step 9, :func:`hkmatch.twoway.agreement`):
-        the fraction of the source that the forward run's map followed by the run
-        back's returns within ``AGREEMENT_RADIUS`` (0.05) sqrt(area) of where it
-        started.  At least ``AGREEMENT`` (0.8): the two runs agreed and the map is
-        the forward run's (the agreeing pairs of the four benchmark sets measured
-        0.82-1.00); below: they disagreed, the map is the one the judgement
-        preferred, and the pair deserves a look (the judged pairs of those sets
-        measured 0.48-0.79).  NaN when step 9 did
+        The two-way check's agreement (step 9): the fraction that came back within
+        ``AGREEMENT_RADIUS`` (0.05) sqrt(area) of where it started.  When the run
+        back's winner was not refined (its coarse map agreed and no rescue took its
+        place), of that run's refinement samples under its coarse map followed by
+        the forward map
+        (:func:`hkmatch.twoway.coarse_agreement`, at least ``COARSE_AGREEMENT``,
+        0.8); otherwise of the source under the forward map followed by the run
+        back's refined one (:func:`hkmatch.twoway.agreement`).  At least
+        ``AGREEMENT`` (0.8): the two runs agreed and the map is the forward run's
+        (on the four benchmark sets: 0.80-1.00, median 0.96); below: they
+        disagreed, the map is the one the judgement preferred, and the pair
+        deserves a look (the judged pairs of those sets measured 0.48-0.79).
+        NaN when step 9 did
         not run (``two_way=False``, given landmarks, ``refine=False``, a
         self-match, or a run back that failed).
     """
@@ -398,9 +411,15 @@ def match(
        ``distance`` and ``orientation`` then describe the refined map.
 
     9. Two-way check (``two_way``, :mod:`hkmatch.twoway`): steps 1-8 again from
-       the target back to the source.  When fewer than 80 % of the source
-       vertices come back within 0.05 sqrt(area) of where they started under
-       the backward map after the forward one, the two runs disagree: each
+       the target back to the source.  When at least 80 % of the samples of
+       that run's refinement come back within 0.05 sqrt(area) of where they
+       started under its coarse map (the start of step 8) followed by the
+       forward map, its winner is the forward answer: the forward map read
+       backwards stands for the winner's refined map (it is not refined
+       again), and only step 8's rescue runs; when it puts no candidate in
+       the winner's place the runs agree.  Otherwise, when fewer than 80 % of
+       the source vertices come back under the forward map followed by the
+       run back's refined one, the two runs disagree: each
        map is scored, read in both directions (its inverse by nearest image),
        by the sum of its two curvature errors times the sum of its two
        geodesic distortions, and the lower wins unless its orientation score
@@ -440,6 +459,23 @@ def match(
         return _match(source, target, landmarks, opt, progress, t_start)
 
 
+class _Run(NamedTuple):
+    """A match run up to its refinement (steps 1-7, :func:`_begin`).
+
+    ``start`` is the map step 8 starts from (in automatic mode the coarse map the
+    choice judged); ``read`` the source vertices whose images in it the refinement
+    reads (every referenced source vertex, or the refinement's samples of them when
+    it subsamples: only these carry the coarse refinement's own images);
+    ``finish()`` runs the rest and returns the :class:`Match` (once);
+    ``finish(refined)`` takes ``refined`` for the winner's refined map instead of
+    refining it (step 8's rescue and the rest still run).
+    """
+
+    start: np.ndarray
+    read: np.ndarray
+    finish: Callable[..., Match]
+
+
 def _match(
     source: Any,
     target: Any,
@@ -454,6 +490,19 @@ def _match(
     ``orient``, when given, is the pair's :class:`OrientationTest` already built (the
     run back of step 9 shares its own with the judgement).
     """
+    return _begin(source, target, landmarks, opt, progress, t_start, orient).finish()
+
+
+def _begin(
+    source: Any,
+    target: Any,
+    landmarks: Any,
+    opt: MatchOptions,
+    progress: bool,
+    t_start: float,
+    orient: OrientationTest | None = None,
+) -> _Run:
+    """:func:`_match` up to the refinement: the start map and the rest to run."""
     from ._progress import Progress
 
     auto = landmarks is None
@@ -530,62 +579,66 @@ def _match(
                 full_dist[pb.s_ids] = residuals(
                     pb, chosen, bool(opt.hks), full_map[pb.s_ids], threads
                 )
-    if opt.refine:
-        with prog.stage("refinement"):
-            trusted = ch.best.trusted if lm_user is None else None
-            initial = full_map
-            term = ch.best.term if lm_user is None else None
-            full_map = _final_refinement(src, tgt, initial, opt, trusted, term)
-            if lm_user is None and ch.sign and trusted is None:
-                full_map = _kept_oriented(src, tgt, initial, full_map, ch, orient, opt)
-            if lm_user is None:
-                saved = rescue(pb, ch, orient, full_map, lambda c: refined_candidate(pb, c, opt))
-                if saved is not None:
-                    # a candidate the bar left out, right once refined: it wins, and the
-                    # ratio is of the two refined maps' curvature errors
-                    best, full_map, ratio = saved
-                    chosen, energy, origin, sample = _chosen(found, best)
-            if sample is not None:
-                chosen, energy = _implied(pb, chosen, full_map, sample, threads)
-        if _two_way(opt, auto, src, tgt):
-            with prog.stage("two-way check"):
-                ran = _two_way_back(src, tgt, opt)
-                if ran is not None:
-                    back, back_orient = ran
-                    agree = agreement(src, full_map, back.map)
-                    if agree < AGREEMENT:  # the two runs disagree: judge them
-                        v = judge(src, tgt, full_map, back.map, orient, (pb.ss, pb.ts), back_orient)
-                        if v.backward:
-                            # the backward run's refined map read forward (refined
-                            # forward again from there, without that run's orientation
-                            # term, it came out less accurate: SCAPE mesh007 -> mesh019
-                            # 0.025 -> 0.030)
-                            full_map = inverse(tgt, src, back.map)
-                            chosen = back.landmarks[:, ::-1].copy()
-                            energy = float(pb.energies(chosen[None], None, threads)[0])
-                            origin, ratio = "reverse", v.ratio
-                        else:
-                            ratio = v.ratio if np.isnan(ratio) else min(ratio, v.ratio)
-        full_dist[pb.s_ids] = residuals(pb, chosen, bool(opt.hks), full_map[pb.s_ids], threads)
-    orientation = orient.score(full_map[orient.query])
-    prog.close()
-    timings = dict(prog.timings)
-    timings["total"] = time.perf_counter() - t_start
-    return Match(
-        map=full_map,
-        distance=full_dist,
-        landmarks=np.asarray(chosen, dtype=np.int64),
-        energy=float(energy),
-        candidates=cands,
-        runner_up_ratio=float(ratio),
-        orientation=float(orientation),
-        solutions=sols,
-        times=pb.times,
-        timings=timings,
-        params=opt.params(len(pb.times), not auto),
-        origin=origin,
-        agreement=agree,
-    )
+
+    def finish(refined: np.ndarray | None = None) -> Match:
+        nonlocal full_map, chosen, energy, origin, sample, ratio, agree
+        if opt.refine:
+            with prog.stage("refinement"):
+                trusted = ch.best.trusted if lm_user is None else None
+                initial = full_map
+                term = ch.best.term if lm_user is None else None
+                if refined is not None:  # the winner's refined map, known already
+                    full_map = refined
+                else:
+                    full_map = _final_refinement(src, tgt, initial, opt, trusted, term)
+                if refined is None and lm_user is None and ch.sign and trusted is None:
+                    full_map = _kept_oriented(src, tgt, initial, full_map, ch, orient, opt)
+                if lm_user is None:
+                    saved = rescue(
+                        pb, ch, orient, full_map, lambda c: refined_candidate(pb, c, opt)
+                    )
+                    if saved is not None:
+                        # a candidate the bar left out, right once refined: it wins, and
+                        # the ratio is of the two refined maps' curvature errors
+                        best, full_map, ratio = saved
+                        chosen, energy, origin, sample = _chosen(found, best)
+                if sample is not None:
+                    chosen, energy = _implied(pb, chosen, full_map, sample, threads)
+            if _two_way(opt, auto, src, tgt):
+                with prog.stage("two-way check"):
+                    agree, back, v = _two_way_check(pb, opt, orient, full_map)
+                if back is not None and v is not None and v.backward:
+                    # the backward run's refined map read forward (refined forward
+                    # again from there, without that run's orientation term, it came
+                    # out less accurate: SCAPE mesh007 -> mesh019 0.025 -> 0.030)
+                    full_map = inverse(tgt, src, back.map)
+                    chosen = back.landmarks[:, ::-1].copy()
+                    energy = float(pb.energies(chosen[None], None, threads)[0])
+                    origin, ratio = "reverse", v.ratio
+                elif v is not None:
+                    ratio = v.ratio if np.isnan(ratio) else min(ratio, v.ratio)
+            full_dist[pb.s_ids] = residuals(pb, chosen, bool(opt.hks), full_map[pb.s_ids], threads)
+        orientation = orient.score(full_map[orient.query])
+        prog.close()
+        timings = dict(prog.timings)
+        timings["total"] = time.perf_counter() - t_start
+        return Match(
+            map=full_map,
+            distance=full_dist,
+            landmarks=np.asarray(chosen, dtype=np.int64),
+            energy=float(energy),
+            candidates=cands,
+            runner_up_ratio=float(ratio),
+            orientation=float(orientation),
+            solutions=sols,
+            times=pb.times,
+            timings=timings,
+            params=opt.params(len(pb.times), not auto),
+            origin=origin,
+            agreement=agree,
+        )
+
+    return _Run(full_map, _read_rows(pb, opt) if opt.refine else pb.s_ids, finish)
 
 
 def _two_way(opt: MatchOptions, auto: bool, source: Any, target: Any) -> bool:
@@ -595,29 +648,58 @@ def _two_way(opt: MatchOptions, auto: bool, source: Any, target: Any) -> bool:
     )
 
 
-def _two_way_back(
-    src: Shape, tgt: Shape, opt: MatchOptions
-) -> tuple[Match, OrientationTest] | None:
-    """The pair matched from the target back to the source (steps 1-8, no step 9).
+def _two_way_check(
+    pb: Problem, opt: MatchOptions, orient: OrientationTest, forward: np.ndarray
+) -> tuple[float, Match | None, Verdict | None]:
+    """Step 9 on the forward run's refined map ``forward``: (agreement, back, verdict).
 
-    With that run's :class:`OrientationTest` (target -> source, which the judgement
-    reads too).  None when that run fails (with a :class:`ShapeWarning` naming the error): the run
-    back is a second opinion, so a pair the forward run matched keeps its map (the
-    search can find no landmark set from one side of a mesh that it finds from the
-    other, e.g. on a non-manifold bow tie).
+    The pair is matched from the target back to the source (steps 1-7,
+    :func:`_begin`, with that run's own :class:`OrientationTest`, which the judgement
+    reads too).  First its coarse map, the start of its refinement, is compared with
+    ``forward`` on that refinement's samples (:func:`hkmatch.twoway.coarse_agreement`).
+    At ``COARSE_AGREEMENT`` or more the run back's winner is the forward run's answer,
+    so ``forward`` read backwards stands for its refined map: the winner is not
+    refined again (the larger part of the run back's cost), but step 8's rescue still
+    refines the candidates that may take its place.  When none does, the runs agree
+    (``back`` None).  Otherwise (a rescued candidate, or coarse maps that disagree)
+    the run back's refined map is compared (:func:`hkmatch.twoway.agreement`); below
+    ``AGREEMENT`` the two maps are judged (``verdict``).  A run back that fails gives
+    (NaN, None, None) with a :class:`ShapeWarning` naming the error: it is a second
+    opinion, so a pair the forward run matched keeps its map (the search can find no
+    landmark set from one side of a mesh that it finds from the other, e.g. on a
+    non-manifold bow tie).
     """
+    src, tgt = pb.src, pb.tgt
+    what = f"{tgt._label} -> {src._label}: the match back for the two-way check"
+    instead = "the forward map is kept unchecked"
 
-    def run() -> tuple[Match, OrientationTest]:
+    def begin() -> tuple[_Run, OrientationTest]:
         t0 = time.perf_counter()
-        orient = OrientationTest(tgt, src)
-        back = _match(tgt, src, None, dataclasses.replace(opt, two_way=False), False, t0, orient)
-        return back, orient
+        back_orient = OrientationTest(tgt, src)
+        one_way = dataclasses.replace(opt, two_way=False)
+        run = _begin(tgt, src, None, one_way, False, t0, back_orient)
+        return run, back_orient
 
-    return _or_warn(
-        run,
-        f"{tgt._label} -> {src._label}: the match back for the two-way check",
-        "the forward map is kept unchecked",
-    )
+    started = _or_warn(begin, what, instead)
+    if started is None:
+        return float("nan"), None, None
+    run, back_orient = started
+    coarse = coarse_agreement(tgt, run.start, forward, run.read)
+    if coarse >= COARSE_AGREEMENT:
+        stand_in = inverse(src, tgt, forward)
+        back = _or_warn(lambda: run.finish(stand_in), what, instead)
+        if back is None:
+            return float("nan"), None, None
+        if np.array_equal(back.map, stand_in):  # no candidate took the winner's place
+            return coarse, None, None
+    else:
+        back = _or_warn(run.finish, what, instead)
+        if back is None:
+            return float("nan"), None, None
+    agree = agreement(src, forward, back.map)
+    if agree >= AGREEMENT:
+        return agree, back, None
+    return agree, back, judge(src, tgt, forward, back.map, orient, (pb.ss, pb.ts), back_orient)
 
 
 def _or_warn(run: Callable[[], _T], what: str, instead: str) -> _T | None:
@@ -670,11 +752,16 @@ def _mirror(shape: Shape, opt: MatchOptions) -> np.ndarray | None:
 def _refinement_start(pb: Problem, c: Candidate, opt: MatchOptions) -> np.ndarray:
     """Pool candidate ``c``'s coarse map as the choice judged it, the start of step 8.
 
-    With images on the vertices the refinement reads (a subsampling refinement reads
-    its samples only; :func:`hkmatch.choice.coarse_images`).
+    With images on the vertices the refinement reads (:func:`_read_rows`; a
+    subsampling refinement reads its samples only; :func:`hkmatch.choice.coarse_images`).
     """
+    return coarse_images(pb, c, _read_rows(pb, opt))
+
+
+def _read_rows(pb: Problem, opt: MatchOptions) -> np.ndarray:
+    """The source vertices whose start image step 8 reads: its samples, or all referenced."""
     rows = read_rows(pb.src, pb.s_ids, len(pb.t_ids), opt.refine_vertices)
-    return coarse_images(pb, c, pb.s_ids if rows is None else rows)
+    return pb.s_ids if rows is None else rows
 
 
 def refined_candidate(pb: Problem, c: Candidate, opt: MatchOptions) -> np.ndarray:

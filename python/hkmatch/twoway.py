@@ -5,12 +5,19 @@ two shapes (the energy sums over the source, the landmark sets spread over the
 source's features, the tests read the source's points), so on a pair whose choice
 is close the pipeline run from the target back to the source can find the right
 map where the forward run kept a part swap or a front/back-turned body, and the
-other way round.  Both runs are complete pipelines; when the backward map, read
-forward, sends most of the source back where it started (:func:`agreement`), the
-forward map stands.  When the two disagree, each answer is judged in both
-directions, by the measures that see what the other misses: the curvature error
-(:class:`hkmatch.choice.CurvatureTest`: a region turned front to back carries
-other curvature) and the geodesic distortion
+other way round.  The run back is a complete pipeline, looked at twice.  First
+its coarse map, the start of its refinement, on that refinement's samples
+(:func:`coarse_agreement`, from the target's side): when the forward map sends
+most of them back where they started, the run back's winner is the forward
+answer, so the forward map read backwards stands for its refined map and the
+winner is not refined again (about half the run back's cost); step 8's rescue
+still refines the candidates that might take its place, and when none does, the
+forward map stands.  Otherwise the run back's refined map, read forward, is
+compared with the forward map on the whole source (:func:`agreement`); when most
+of it comes back the forward map stands too.  When the two disagree, each
+answer is judged in both directions, by the measures that see what the other
+misses: the curvature error (:class:`hkmatch.choice.CurvatureTest`: a region
+turned front to back carries other curvature) and the geodesic distortion
 (:func:`hkmatch.choice.geodesic_distortion`: a swapped arm stretches the
 distances to the rest of the body), each summed over the map and its inverse,
 and their product (both are relative measures, so the product weighs a relative
@@ -36,7 +43,16 @@ from .choice import (
 )
 from .shape import Shape, Spectrum
 
-__all__ = ["AGREEMENT", "AGREEMENT_RADIUS", "Verdict", "agreement", "inverse", "judge"]
+__all__ = [
+    "AGREEMENT",
+    "AGREEMENT_RADIUS",
+    "COARSE_AGREEMENT",
+    "Verdict",
+    "agreement",
+    "coarse_agreement",
+    "inverse",
+    "judge",
+]
 
 #: a source vertex comes back when the backward map of its forward image lies within
 #: this many sqrt(area) of it (a hand's width on a body: the refined maps' own error
@@ -46,6 +62,15 @@ AGREEMENT_RADIUS = 0.05
 #: on the four sets: the 255 agreeing pairs 0.82-1.00, the 12 judged ones 0.48-0.79;
 #: SCAPE with holes, a forward map with a part swapped or turned 0.35-0.36)
 AGREEMENT = 0.8
+#: the run back's winner is not refined when at least this fraction of its
+#: refinement's samples comes back under its coarse map and the forward map
+#: (:func:`coarse_agreement`, the same radius).  Measured on the four sets (267
+#: pairs): the 10 pairs whose refined maps disagree 0.45-0.68; the agreeing ones' 5th
+#: percentiles 0.77-0.94, medians 0.96-0.97 (the coarse maps are less accurate), so 243
+#: pairs skip it and 14 agreeing ones are refined to be sure.  SCAPE with holes has the
+#: one case the rescue is kept for: mesh033 -> mesh064 (radius 0.03) 0.86 here, its run
+#: back's rescue switching to another candidate (refined agreement 0.36)
+COARSE_AGREEMENT = 0.8
 
 
 def agreement(source: Shape, forward: np.ndarray, backward: np.ndarray) -> float:
@@ -64,6 +89,32 @@ def agreement(source: Shape, forward: np.ndarray, backward: np.ndarray) -> float
     V = source.V_normalized
     d = np.full(x.size, np.inf)
     d[ok] = np.linalg.norm(V[x[ok]] - V[back[ok]], axis=1)
+    return float(np.mean(d <= AGREEMENT_RADIUS))
+
+
+def coarse_agreement(
+    target: Shape, backward: np.ndarray, forward: np.ndarray, points: np.ndarray | None = None
+) -> float:
+    """Fraction of the target's ``points`` that ``forward ∘ backward`` returns.
+
+    The first, cheaper look of the two-way check, from the target's side:
+    ``backward`` is the run back's coarse map (target → source), the start of its
+    refinement, and ``points`` the target vertices whose images that refinement
+    reads (its samples; default, and of those given: every vertex ``backward``
+    maps, -1 unmapped);
+    ``forward`` is the forward run's refined map (source → target, -1 unmapped,
+    which never returns).  Returned means within :data:`AGREEMENT_RADIUS`
+    sqrt(area) in space, on the area-normalised target.  0 without a point.
+    """
+    y = np.flatnonzero(backward >= 0) if points is None else np.asarray(points, dtype=np.int64)
+    y = y[backward[y] >= 0]
+    if y.size == 0:
+        return 0.0
+    z = forward[backward[y]]
+    ok = z >= 0
+    V = target.V_normalized
+    d = np.full(y.size, np.inf)
+    d[ok] = np.linalg.norm(V[y[ok]] - V[z[ok]], axis=1)
     return float(np.mean(d <= AGREEMENT_RADIUS))
 
 
