@@ -477,20 +477,10 @@ class _Run(NamedTuple):
 
 
 def _match(
-    source: Any,
-    target: Any,
-    landmarks: Any,
-    opt: MatchOptions,
-    progress: bool,
-    t_start: float,
-    orient: OrientationTest | None = None,
+    source: Any, target: Any, landmarks: Any, opt: MatchOptions, progress: bool, t_start: float
 ) -> Match:
-    """:func:`match` of shapes or paths.
-
-    ``orient``, when given, is the pair's :class:`OrientationTest` already built (the
-    run back of step 9 shares its own with the judgement).
-    """
-    return _begin(source, target, landmarks, opt, progress, t_start, orient).finish()
+    """:func:`match` of shapes or paths."""
+    return _begin(source, target, landmarks, opt, progress, t_start).finish()
 
 
 def _begin(
@@ -502,7 +492,11 @@ def _begin(
     t_start: float,
     orient: OrientationTest | None = None,
 ) -> _Run:
-    """:func:`_match` up to the refinement: the start map and the rest to run."""
+    """:func:`_match` up to the refinement: the start map and the rest to run.
+
+    ``orient``, when given, is the pair's :class:`OrientationTest` already built (the
+    run back of step 9 shares its own with the judgement).
+    """
     from ._progress import Progress
 
     auto = landmarks is None
