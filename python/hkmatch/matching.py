@@ -679,17 +679,12 @@ def _two_way_check(
         return float("nan"), None, None
     run, back_orient = started
     coarse = coarse_agreement(tgt, run.start, forward, run.read)
-    if coarse >= COARSE_AGREEMENT:
-        stand_in = inverse(src, tgt, forward)
-        back = _or_warn(lambda: run.finish(stand_in), what, instead)
-        if back is None:
-            return float("nan"), None, None
-        if np.array_equal(back.map, stand_in):  # no candidate took the winner's place
-            return coarse, None, None
-    else:
-        back = _or_warn(run.finish, what, instead)
-        if back is None:
-            return float("nan"), None, None
+    stand_in = inverse(src, tgt, forward) if coarse >= COARSE_AGREEMENT else None
+    back = _or_warn(lambda: run.finish(stand_in), what, instead)
+    if back is None:
+        return float("nan"), None, None
+    if stand_in is not None and np.array_equal(back.map, stand_in):
+        return coarse, None, None  # no candidate took the stand-in winner's place
     agree = agreement(src, forward, back.map)
     if agree >= AGREEMENT:
         return agree, back, None

@@ -80,16 +80,7 @@ def agreement(source: Shape, forward: np.ndarray, backward: np.ndarray) -> float
     unmapped, which never returns); returned means within :data:`AGREEMENT_RADIUS`
     sqrt(area) in space, on the area-normalised source.
     """
-    x = np.flatnonzero(source.referenced)
-    if x.size == 0:
-        return 0.0
-    y = forward[x]
-    back = np.where(y >= 0, backward[np.maximum(y, 0)], -1)
-    ok = back >= 0
-    V = source.V_normalized
-    d = np.full(x.size, np.inf)
-    d[ok] = np.linalg.norm(V[x[ok]] - V[back[ok]], axis=1)
-    return float(np.mean(d <= AGREEMENT_RADIUS))
+    return _returned(source, np.flatnonzero(source.referenced), forward, backward)
 
 
 def coarse_agreement(
@@ -107,14 +98,23 @@ def coarse_agreement(
     sqrt(area) in space, on the area-normalised target.  0 without a point.
     """
     y = np.flatnonzero(backward >= 0) if points is None else np.asarray(points, dtype=np.int64)
-    y = y[backward[y] >= 0]
-    if y.size == 0:
+    return _returned(target, y[backward[y] >= 0], backward, forward)
+
+
+def _returned(shape: Shape, x: np.ndarray, there: np.ndarray, back: np.ndarray) -> float:
+    """Fraction of ``shape``'s vertices ``x`` that ``back ∘ there`` returns (0 without one).
+
+    Returned: both maps defined (-1 never returns) and the end within
+    :data:`AGREEMENT_RADIUS` of the start on the area-normalised ``shape``.
+    """
+    if x.size == 0:
         return 0.0
-    z = forward[backward[y]]
-    ok = z >= 0
-    V = target.V_normalized
-    d = np.full(y.size, np.inf)
-    d[ok] = np.linalg.norm(V[y[ok]] - V[z[ok]], axis=1)
+    y = there[x]
+    end = np.where(y >= 0, back[np.maximum(y, 0)], -1)
+    ok = end >= 0
+    V = shape.V_normalized
+    d = np.full(x.size, np.inf)
+    d[ok] = np.linalg.norm(V[x[ok]] - V[end[ok]], axis=1)
     return float(np.mean(d <= AGREEMENT_RADIUS))
 
 
