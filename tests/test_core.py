@@ -181,6 +181,20 @@ def test_pair_geodesic_matches_scipy_dijkstra() -> None:
     np.testing.assert_allclose(got, want, rtol=1e-12)
     assert np.isinf(got).any()
     np.testing.assert_array_equal(got, _core.pair_geodesic(V, F, src, tgt, threads=1))
+    # the kept graph: the same bits, for any thread count, and the same checks
+    g = _core.EdgeGraph(V, F)
+    assert g.n_vertices == n
+    np.testing.assert_array_equal(g.distances(src, tgt), got)
+    rev = np.ascontiguousarray(src[::-1]), np.ascontiguousarray(tgt[::-1])
+    np.testing.assert_array_equal(g.distances(*rev, threads=1), got[::-1])
+    with pytest.raises(ValueError, match="`targets` must have the same length as `sources`"):
+        g.distances(src, tgt[:3])
+    with pytest.raises(ValueError, match="`targets` contains vertex id"):
+        g.distances(np.array([0]), np.array([n]))
+    with pytest.raises(ValueError, match=r"`V` must have shape \(n, 3\)"):
+        _core.EdgeGraph(V[:, :2].copy(), F)
+    with pytest.raises(ValueError, match="`F` contains vertex id"):
+        _core.EdgeGraph(V, np.array([[0, 1, n]]))
 
 
 def test_errors() -> None:

@@ -74,6 +74,27 @@ def test_scipy_fallback_equals_core_when_available():
     )
 
 
+def test_a_shape_keeps_its_edge_graph_and_pickles_without_it():
+    import pickle
+
+    from hkmatch import _core
+
+    s = sphere(3)
+    rng = np.random.default_rng(2)
+    a = rng.integers(0, s.n_vertices, 200)
+    b = rng.integers(0, s.n_vertices, 200)
+    want = _core.pair_geodesic(s.V, s.F, a, b)  # the one-call oracle, graph built for it
+    np.testing.assert_array_equal(ev.pair_geodesic(s, a, b), want)
+    kept = s._derived["core_edge_graph"]
+    np.testing.assert_array_equal(ev.pair_geodesic(s, b, a), _core.pair_geodesic(s.V, s.F, b, a))
+    assert s._derived["core_edge_graph"] is kept  # built once per shape
+    s.laplacian()
+    copy = pickle.loads(pickle.dumps(s))
+    assert "core_edge_graph" not in copy._derived  # a core object: rebuilt when asked for
+    assert "lap" in copy._derived  # the rest of the derived data travels
+    np.testing.assert_array_equal(ev.pair_geodesic(copy, a, b), want)
+
+
 def test_identity_is_zero_and_unmatched_is_inf():
     s = sphere(2)
     ids = np.arange(s.n_vertices)

@@ -13,6 +13,7 @@ from numpy.typing import NDArray
 
 __all__ = [
     "Cholesky",
+    "EdgeGraph",
     "__version__",
     "csr_matmul",
     "heat_kernel_map",
@@ -139,6 +140,25 @@ def pair_geodesic(
     threads: int | None = None,
 ) -> NDArray[np.float64]:
     """Edge-graph shortest-path distance from ``sources[r]`` to ``targets[r]`` (inf if none)."""
+
+@final
+class EdgeGraph:
+    """A mesh's edge graph (V (n, 3) float64, F (m, 3) int64), built once for many calls.
+
+    ``ValueError`` for malformed or non-finite input, as :func:`pair_geodesic`.
+    """
+
+    def __new__(cls, V: NDArray[np.float64], F: NDArray[np.int64]) -> EdgeGraph: ...
+    @property
+    def n_vertices(self) -> int:
+        """Number of vertices."""
+    def distances(
+        self,
+        sources: NDArray[np.int64],
+        targets: NDArray[np.int64],
+        threads: int | None = None,
+    ) -> NDArray[np.float64]:
+        """:func:`pair_geodesic` on this graph, the same bits."""
 
 @final
 class Cholesky:

@@ -127,6 +127,21 @@ def _core_pair_geodesic() -> Any:
     return getattr(_core, "pair_geodesic", None)
 
 
+def _core_graph(shape: Shape) -> Any:
+    """The Rust core's edge graph of ``shape`` (``_core.EdgeGraph``), built once per shape.
+
+    Shape-only: every distance query of a pair (the choice's distortions, the two-way
+    check's judgement, the scoring) reads the same graph (0.3 s to build at 500k
+    vertices).  None when the core has no ``EdgeGraph``.
+    """
+    if "core_edge_graph" not in shape._derived:
+        from . import _core  # type: ignore[attr-defined]
+
+        make = getattr(_core, "EdgeGraph", None)
+        shape._derived["core_edge_graph"] = None if make is None else make(shape.V, shape.F)
+    return shape._derived["core_edge_graph"]
+
+
 # -- geodesic distances ----------------------------------------------------------------
 def _pair_geodesic_scipy(shape: Shape, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Exact edge-graph distances between ``a[i]`` and ``b[i]`` with scipy's Dijkstra.
@@ -200,9 +215,12 @@ def pair_geodesic(target: Any, a: Any, b: Any, *, threads: int | None = None) ->
         )
     fast = _core_pair_geodesic()
     if fast is not None and a.size:
-        d = fast(
-            shape.V, shape.F, np.ascontiguousarray(a), np.ascontiguousarray(b), threads=threads
-        )
+        a, b = np.ascontiguousarray(a), np.ascontiguousarray(b)
+        graph = _core_graph(shape)
+        if graph is not None:
+            d = graph.distances(a, b, threads=threads)
+        else:
+            d = fast(shape.V, shape.F, a, b, threads=threads)
         return np.asarray(d, dtype=np.float64)
     return _pair_geodesic_scipy(shape, a, b)
 

@@ -131,6 +131,11 @@ def _check_arrays(V: Any, F: Any, name: str) -> tuple[np.ndarray, np.ndarray]:
     return V, F
 
 
+#: ``Shape._derived`` entries that are not pickled: objects of the Rust core, rebuilt
+#: from the mesh when asked for again
+_UNPICKLED = frozenset({"core_edge_graph"})
+
+
 class Shape:
     """A triangle mesh with its Laplace–Beltrami spectrum, computed once and cached.
 
@@ -453,6 +458,12 @@ class Shape:
     def __repr__(self) -> str:
         label = f"{self.name!r}, " if self.name else ""
         return f"Shape({label}n_vertices={self.n_vertices}, n_faces={self.n_faces})"
+
+    def __getstate__(self) -> dict[str, Any]:
+        """Pickled without the derived objects of the Rust core (rebuilt when asked for)."""
+        state = self.__dict__.copy()
+        state["_derived"] = {k: v for k, v in self._derived.items() if k not in _UNPICKLED}
+        return state
 
     @property
     def V_normalized(self) -> np.ndarray:

@@ -22,7 +22,7 @@ pub mod pool;
 pub use cholesky::{csr_matmul, Ordering, SparseCholesky};
 pub use error::{CoreError, Result};
 pub use fmap::orientation_operators;
-pub use geodesic::{pair_geodesic, EdgeGraph};
+pub use geodesic::{pair_geodesic, EdgeGraph, PairDistances};
 pub use hkm::{heat_kernel_map, landmark_energies, propagate, Spectrum};
 pub use l2::{l2_descend, l2_descend_strided, l2_nearest};
 pub use l2_grouped::{l2_groups, l2_nearest_grouped};

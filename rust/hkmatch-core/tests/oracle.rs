@@ -431,6 +431,12 @@ fn pair_geodesic_matches_full_dijkstra() {
     let got = pair_geodesic(&v, &f, &sources, &targets, Some(2)).unwrap();
     let one = pair_geodesic(&v, &f, &sources, &targets, Some(1)).unwrap();
     assert_eq!(got, one);
+    // the kept graph: the same bits for every call and thread count
+    let kept = PairDistances::new(&v, &f).unwrap();
+    assert_eq!(kept.n_vertices(), n);
+    assert_eq!(kept.distances(&sources, &targets, Some(2)).unwrap(), got);
+    assert_eq!(kept.distances(&sources, &targets, Some(1)).unwrap(), got);
+    assert!(kept.distances(&[0, 1], &[0], None).is_err());
     for r in 0..sources.len() {
         let want = full_dijkstra(&v, &f, sources[r] as usize)[targets[r] as usize];
         if want.is_infinite() {

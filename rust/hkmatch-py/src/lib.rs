@@ -563,18 +563,7 @@ fn pair_geodesic<'py>(
     let threads = core::check_threads(threads).py()?;
     let v = array::<f64>(V, "V", 2, "(n, 3)")?;
     let f = array::<i64>(F, "F", 2, "(m, 3)")?;
-    if v.shape()[1] != 3 {
-        return Err(PyValueError::new_err(format!(
-            "`V` must have shape (n, 3), got {}",
-            shape_str(v.shape())
-        )));
-    }
-    if f.shape()[1] != 3 {
-        return Err(PyValueError::new_err(format!(
-            "`F` must have shape (m, 3), got {}",
-            shape_str(f.shape())
-        )));
-    }
+    check_mesh_shapes(v.shape(), f.shape())?;
     let s = array::<i64>(sources, "sources", 1, "(s,)")?;
     let t = array::<i64>(targets, "targets", 1, "(s,)")?;
     let (vs, fs, ss, tts) = (slice(&v), slice(&f), slice(&s), slice(&t));
@@ -582,6 +571,87 @@ fn pair_geodesic<'py>(
         .detach(|| core::pair_geodesic(vs, fs, ss, tts, threads))
         .py()?;
     Ok(PyArray1::from_vec(py, d))
+}
+
+/// A mesh's edge graph, built once for many :meth:`distances` calls.
+///
+/// ``pair_geodesic(V, F, ...)`` builds the same graph on every call (0.3 s at 500k
+/// vertices); a shape that measures distances many times keeps one of these.
+///
+/// Parameters
+/// ----------
+/// V : (n, 3) float64
+/// F : (m, 3) int64
+#[pyclass(module = "hkmatch._core", name = "EdgeGraph", frozen)]
+struct EdgeGraph {
+    inner: core::PairDistances,
+}
+
+#[pymethods]
+impl EdgeGraph {
+    #[new]
+    #[allow(non_snake_case)]
+    fn new(py: Python<'_>, V: &Bound<'_, PyAny>, F: &Bound<'_, PyAny>) -> PyResult<Self> {
+        let v = array::<f64>(V, "V", 2, "(n, 3)")?;
+        let f = array::<i64>(F, "F", 2, "(m, 3)")?;
+        check_mesh_shapes(v.shape(), f.shape())?;
+        let (vs, fs) = (slice(&v), slice(&f));
+        let inner = py.detach(|| core::PairDistances::new(vs, fs)).py()?;
+        Ok(EdgeGraph { inner })
+    }
+
+    /// Number of vertices.
+    #[getter]
+    fn n_vertices(&self) -> usize {
+        self.inner.n_vertices()
+    }
+
+    /// Distance from ``sources[r]`` to ``targets[r]`` along the edges, for every ``r``.
+    ///
+    /// The same values as ``pair_geodesic(V, F, sources, targets)``, bit for bit.
+    ///
+    /// Parameters
+    /// ----------
+    /// sources : (s,) int64
+    /// targets : (s,) int64
+    /// threads : int, optional
+    ///
+    /// Returns
+    /// -------
+    /// (s,) float64
+    ///     ``inf`` when unreachable.
+    #[pyo3(signature = (sources, targets, threads=None))]
+    fn distances<'py>(
+        &self,
+        py: Python<'py>,
+        sources: &Bound<'py, PyAny>,
+        targets: &Bound<'py, PyAny>,
+        threads: Option<i64>,
+    ) -> PyResult<Bound<'py, PyArray1<f64>>> {
+        let threads = core::check_threads(threads).py()?;
+        let s = array::<i64>(sources, "sources", 1, "(s,)")?;
+        let t = array::<i64>(targets, "targets", 1, "(s,)")?;
+        let (ss, ts) = (slice(&s), slice(&t));
+        let inner = &self.inner;
+        let d = py.detach(|| inner.distances(ss, ts, threads)).py()?;
+        Ok(PyArray1::from_vec(py, d))
+    }
+}
+
+fn check_mesh_shapes(v: &[usize], f: &[usize]) -> PyResult<()> {
+    if v[1] != 3 {
+        return Err(PyValueError::new_err(format!(
+            "`V` must have shape (n, 3), got {}",
+            shape_str(v)
+        )));
+    }
+    if f[1] != 3 {
+        return Err(PyValueError::new_err(format!(
+            "`F` must have shape (m, 3), got {}",
+            shape_str(f)
+        )));
+    }
+    Ok(())
 }
 
 /// The three arrays of a compressed sparse matrix (`indptr` (n + 1,) int64, `indices`
@@ -894,5 +964,6 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(csr_matmul, m)?)?;
     m.add_function(wrap_pyfunction!(orientation_operators, m)?)?;
     m.add_class::<Cholesky>()?;
+    m.add_class::<EdgeGraph>()?;
     Ok(())
 }
