@@ -210,12 +210,20 @@ def test_two_runs_that_agree_leave_the_forward_map(monkeypatch, mirror_shape):
         return run
 
     monkeypatch.setattr(hm, "_begin", begin)
+    measured = []  # the shapes whose map's heat-kernel residuals were measured
+    real_residuals = hm.residuals
+    monkeypatch.setattr(
+        hm, "residuals", lambda pb, *a: measured.append(pb.src) or real_residuals(pb, *a)
+    )
     m = hkmatch.match(source, target, k=K_FIGURE)
     assert judged == [] and refined == [source]  # the run back stopped before step 8
+    assert measured == [source]  # the run back's Match.distance is never read
     assert [s for s, _, _ in starts] == [source, target]
     plain = hkmatch.match(source, target, k=K_FIGURE, two_way=False)
     assert np.array_equal(m.map, plain.map) and m.origin == plain.origin
     assert m.runner_up_ratio == plain.runner_up_ratio
+    assert np.array_equal(m.distance, plain.distance)
+    assert np.isfinite(m.distance[source.referenced]).all()
     # what was measured, and the same as the function on the two maps
     assert m.agreement == coarse_agreement(target, starts[1][1], plain.map, starts[1][2])
     assert m.agreement >= COARSE_AGREEMENT

@@ -468,7 +468,9 @@ class _Run(NamedTuple):
     it subsamples: only these carry the coarse refinement's own images);
     ``finish()`` runs the rest and returns the :class:`Match` (once);
     ``finish(refined)`` takes ``refined`` for the winner's refined map instead of
-    refining it (step 8's rescue and the rest still run).
+    refining it (step 8's rescue and the rest still run); ``finish(distances=False)``
+    leaves :attr:`Match.distance` infinite instead of measuring the map's heat-kernel
+    residuals (the run back of step 9 reads its map only: 1.4 s at 500k vertices).
     """
 
     start: np.ndarray
@@ -574,7 +576,7 @@ def _begin(
                     pb, chosen, bool(opt.hks), full_map[pb.s_ids], threads
                 )
 
-    def finish(refined: np.ndarray | None = None) -> Match:
+    def finish(refined: np.ndarray | None = None, distances: bool = True) -> Match:
         nonlocal full_map, chosen, energy, origin, sample, ratio, agree
         if opt.refine:
             with prog.stage("refinement"):
@@ -611,7 +613,10 @@ def _begin(
                     origin, ratio = "reverse", v.ratio
                 elif v is not None:
                     ratio = v.ratio if np.isnan(ratio) else min(ratio, v.ratio)
-            full_dist[pb.s_ids] = residuals(pb, chosen, bool(opt.hks), full_map[pb.s_ids], threads)
+            if distances:
+                full_dist[pb.s_ids] = residuals(
+                    pb, chosen, bool(opt.hks), full_map[pb.s_ids], threads
+                )
         orientation = orient.score(full_map[orient.query])
         prog.close()
         timings = dict(prog.timings)
@@ -680,7 +685,7 @@ def _two_way_check(
     run, back_orient = started
     coarse = coarse_agreement(tgt, run.start, forward, run.read)
     stand_in = inverse(src, tgt, forward) if coarse >= COARSE_AGREEMENT else None
-    back = _or_warn(lambda: run.finish(stand_in), what, instead)
+    back = _or_warn(lambda: run.finish(stand_in, distances=False), what, instead)
     if back is None:
         return float("nan"), None, None
     if stand_in is not None and np.array_equal(back.map, stand_in):

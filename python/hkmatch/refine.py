@@ -291,11 +291,29 @@ def _from_samples(
     every vertex of ``final`` then starts from the image of its nearest sample (in
     3-D) and descends on the target's edge graph (:func:`_descend`).
     """
-    workers = _threads.current() or -1
     ki = C.shape[0]
-    _, near = cKDTree(source.V[sample]).query(source.V[final], workers=workers)
-    start = data.nearest(phi_s[sample, :ki] @ C, ki)[near]
-    return _descend(phi_s[final, :ki] @ C, phi_t, _neighbours(target), start)
+    start = data.nearest(phi_s[sample, :ki] @ C, ki)[_nearest_sample(source, sample, final)]
+    # every vertex: the embedding read in place, not gathered (a 400 MB copy at 500k)
+    every = final.size == phi_s.shape[0] and np.array_equal(final, np.arange(final.size))
+    rows = phi_s[:, :ki] if every else phi_s[final, :ki]
+    return _descend(rows @ C, phi_t, _neighbours(target), start)
+
+
+def _nearest_sample(source: Shape, sample: np.ndarray, final: np.ndarray) -> np.ndarray:
+    """For every vertex of ``final``, the position in ``sample`` of its nearest sample in 3-D.
+
+    Shape-only (kept per shape, sample and vertex set: the refinements of a pair's
+    candidates and of its run back map the same vertices from the same samples).
+    """
+
+    def build() -> np.ndarray:
+        workers = _threads.current() or -1
+        _, near = cKDTree(source.V[sample]).query(source.V[final], workers=workers)
+        near.setflags(write=False)
+        return near  # type: ignore[no-any-return]
+
+    key = np.concatenate([[sample.size], sample, final]).astype(np.int64)
+    return _per_rows(source, "nearest_sample", 0, key, build)  # type: ignore[no-any-return]
 
 
 def _neighbours(shape: Shape) -> np.ndarray:
