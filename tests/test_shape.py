@@ -628,6 +628,17 @@ def test_features_are_bump_tips():
     h = hkmatch.hks(s, [hkmatch.features.__globals__["feature_time"](s.spectrum(40))], 40)[:, 0]
     assert np.all(np.diff(h[f]) <= 0)
     np.testing.assert_array_equal(hkmatch.features(s, k=40, max_features=2), f[:2])
+    # kept per shape and spectrum: the same ids as a fresh shape's, and a caller's copy
+    f[:] = -1
+    again = hkmatch.features(s, k=40)
+    fresh = hkmatch.features(Shape(V, F), k=40)
+    np.testing.assert_array_equal(again, fresh)
+    assert again.min() >= 0
+    # another time is another detection, not the kept one
+    t_small = 0.2 * hkmatch.features.__globals__["feature_time"](s.spectrum(40))
+    np.testing.assert_array_equal(
+        hkmatch.features(s, k=40, time=t_small), hkmatch.features(Shape(V, F), k=40, time=t_small)
+    )
 
 
 def test_features_skip_unreferenced_vertices():

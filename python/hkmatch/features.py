@@ -68,7 +68,20 @@ def features(
     t = feature_time(spec) if time is None else float(time)
     if not (np.isfinite(t) and t > 0):
         raise InputError(f"`time` must be a positive finite number, got {time!r}")
-    h = hks(sh, [t], spec)[:, 0]
+    # shape-only: kept per shape, spectrum and time (a pair's run back and every pair
+    # of a batch ask again; 0.6 s at 500k vertices)
+    key = f"features:{t!r}"
+    got = sh._derived.get(key)
+    if got is None or got[0] is not spec:
+        got = sh._derived[key] = (spec, _maxima(sh, hks(sh, [t], spec)[:, 0]))
+    ids = got[1]
+    if max_features is not None:
+        ids = ids[: int(max_features)]
+    return ids.copy()
+
+
+def _maxima(sh: Shape, h: np.ndarray) -> np.ndarray:
+    """The vertices whose ``h`` exceeds their 2-ring's, by decreasing ``h`` (int64)."""
     R = two_ring(sh).tocoo()
     # welded copies of a vertex (same position, same signature) do not compete with
     # it, and are never features themselves
@@ -78,7 +91,4 @@ def features(
     np.maximum.at(ring_max, R.row[keep], h[R.col[keep]])
     is_max = (h > ring_max) & sh.referenced & own
     ids = np.flatnonzero(is_max)
-    ids = ids[np.argsort(-h[ids], kind="stable")]
-    if max_features is not None:
-        ids = ids[: int(max_features)]
-    return ids.astype(np.int64)
+    return ids[np.argsort(-h[ids], kind="stable")].astype(np.int64)
