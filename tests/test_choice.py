@@ -194,6 +194,16 @@ def test_orientation_test_reads_cells_along_the_surface():
     test = OrientationTest(bent, straight)
     assert test.score(test.query) > 0.98
     assert OrientationTest(bent, mirrored).score(test.query) < -0.98
+    # the source side is the source's: kept for its next test, the same as a fresh
+    # shape's, read-only; the target side is the new target's
+    again = OrientationTest(bent, mirrored)
+    assert again.query is test.query and again.src_sign is test.src_sign
+    assert not again.query.flags.writeable
+    fresh = OrientationTest(Shape(*_tube(True)), mirrored)
+    for name in OrientationTest._SOURCE_SIDE:
+        np.testing.assert_array_equal(getattr(fresh, name), getattr(test, name))
+    assert again.score(test.query) == fresh.score(test.query) < -0.98
+    np.testing.assert_array_equal(again.Vt, mirrored.V_normalized)
     # every cell's vertices are connected along the surface: no cell spans both legs
     legs = np.sign(bent.V[test.query, 0])
     upper = bent.V[test.query, 1] < 0.9  # below the bend

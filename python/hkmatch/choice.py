@@ -309,9 +309,29 @@ class OrientationTest:
     image.
     """
 
+    #: the source-side arrays, kept per source shape (shape-only)
+    _SOURCE_SIDE = ("labels", "query", "cell", "counts", "x", "a", "b", "src_sign")
+
     def __init__(
         self, src: Shape, tgt: Shape, n_cells: int = 100, per_cell: int = 16, n_neighbors: int = 4
     ) -> None:
+        # the cells, their triples and the source's signs depend on the source only: a
+        # shape matched to several others (a batch, the run back's judgement, the
+        # mirror twins' self-match) builds them once (1.5 s at 500k vertices)
+        key = f"orientation_cells:{n_cells}:{per_cell}:{n_neighbors}"
+        kept = src._derived.get(key)
+        if kept is None:
+            self._build_source_side(src, n_cells, per_cell, n_neighbors)
+            kept = tuple(getattr(self, name) for name in self._SOURCE_SIDE)
+            for arr in kept:
+                arr.setflags(write=False)
+            src._derived[key] = kept
+        for name, arr in zip(self._SOURCE_SIDE, kept):
+            setattr(self, name, arr)
+        self.Vt = tgt.V_normalized
+        self.Nt = outward_normals(tgt)
+
+    def _build_source_side(self, src: Shape, n_cells: int, per_cell: int, n_neighbors: int) -> None:
         ids = np.flatnonzero(src.referenced)
         Vs = src.V_normalized
         centres = ids[_fps(Vs[ids], n_cells)]
@@ -336,8 +356,6 @@ class OrientationTest:
         self.a = nb[:, ii].ravel()
         self.b = nb[:, jj].ravel()
         self.src_sign = self._signed(Vs, outward_normals(src), self.query)
-        self.Vt = tgt.V_normalized
-        self.Nt = outward_normals(tgt)
 
     def _mean(self, values: np.ndarray) -> np.ndarray:
         out = np.zeros((len(self.counts), 3))
