@@ -467,16 +467,6 @@ pub fn pair_geodesic(
     targets: &[i64],
     threads: Option<usize>,
 ) -> Result<Vec<f64>> {
-    if sources.len() != targets.len() {
-        return Err(invalid(
-            "targets",
-            format!(
-                "must have the same length as `sources` ({}), got {}",
-                sources.len(),
-                targets.len()
-            ),
-        ));
-    }
     PairDistances::new(v, f)?.distances(sources, targets, threads)
 }
 
