@@ -49,3 +49,21 @@ def test_pool_skips_a_duplicate_of_a_pooled_set():
     found = _search([[100, 200, 300], [101, 200, 300], [100, 200, 300]], [1.0, 3.0, 2.0])
     assert found.pool(1) == [0, 1]
     assert found.pool(2) == [0, 1]
+
+
+def test_residuals_in_blocks_are_the_whole_maxima(monkeypatch, figure_source, figure_target):
+    """``propagation.residuals`` works in blocks of rows: against the one-expression oracle."""
+    from conftest import K_FIGURE
+    from hkmatch import _core, propagation
+    from hkmatch.propagation import Problem
+
+    pb = Problem(figure_source, figure_target, K_FIGURE, 16, None)
+    lm = np.array([[0, 5], [40, 90], [200, 17]], dtype=np.int64)
+    image = np.random.default_rng(3).choice(pb.t_ids, pb.s_ids.size)
+    c = pb.compact(lm)
+    phi = _core.heat_kernel_map(pb.s_evecs, pb.ss.evals, pb.times, np.ascontiguousarray(c[:, 0]))
+    psi = _core.heat_kernel_map(pb.t_evecs, pb.ts.evals, pb.times, np.ascontiguousarray(c[:, 1]))
+    want = np.max(np.abs(phi - psi[pb.t_pos[image]]), axis=1)
+    assert want.shape == (pb.s_ids.size,) and want.max() > 0
+    monkeypatch.setattr(propagation, "RESIDUAL_BLOCK", 7)  # many blocks, a short last one
+    np.testing.assert_array_equal(propagation.residuals(pb, lm, False, image, None), want)

@@ -173,6 +173,10 @@ def pointwise(pb: Problem, C: np.ndarray, rows: np.ndarray | None = None) -> np.
     return full
 
 
+#: rows per block of :func:`residuals`
+RESIDUAL_BLOCK = 16384
+
+
 def residuals(
     pb: Problem, lm: np.ndarray, hks: bool, image: np.ndarray, threads: int | None
 ) -> np.ndarray:
@@ -186,4 +190,11 @@ def residuals(
     psi = _core.heat_kernel_map(
         pb.t_evecs, pb.ts.evals, pb.times, np.ascontiguousarray(c[:, 1]), hks=hks, threads=threads
     )
-    return np.max(np.abs(phi - psi[pb.t_pos[image]]), axis=1)
+    # in blocks of rows: the same maxima without three (n, columns) temporaries (about
+    # 1 GB at 500k vertices, most of the 2 s this took there)
+    rows = pb.t_pos[image]
+    out = np.empty(phi.shape[0])
+    for a in range(0, phi.shape[0], RESIDUAL_BLOCK):
+        b = a + RESIDUAL_BLOCK
+        out[a:b] = np.max(np.abs(phi[a:b] - psi[rows[a:b]]), axis=1)
+    return out
