@@ -507,6 +507,21 @@ def test_samples_are_cached_per_shape_and_candidate_set(figure_source, monkeypat
     assert not np.array_equal(a, b)
     np.testing.assert_array_equal(refine._sample(s, every, 400), refine._subsample(s.V, every, 400))
     assert refine._sample(s, half, 10**6) is half  # all of them: nothing to sample
+    # the Z-order of a candidate set is computed once for every size sampled from it
+    s2 = hkmatch.Shape(figure_source.V, figure_source.F)
+    calls = []
+    real_order = refine._z_order
+
+    def counting(V, c):
+        calls.append(c.size)
+        return real_order(V, c)
+
+    for m in (300, 200, 301):
+        monkeypatch.setattr(refine, "_z_order", counting)
+        got = refine._sample(s2, every, m)
+        monkeypatch.setattr(refine, "_z_order", real_order)  # the oracle computes afresh
+        np.testing.assert_array_equal(got, refine._subsample(s2.V, every, m))
+    assert calls == [every.size]
     # at most SAMPLES_KEPT per shape, the oldest dropped first
     monkeypatch.setattr(refine, "SAMPLES_KEPT", 2)
     c = refine._sample(s, every[1:], 500)

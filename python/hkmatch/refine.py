@@ -360,7 +360,15 @@ def _sample(shape: Shape, candidates: np.ndarray, m: int) -> np.ndarray:
     kept = shape._derived.setdefault("samples", {})
     hit = kept.get(key)
     if hit is None:
-        hit = _subsample(shape.V, c, m)
+        # the Z-order of the candidates, once per candidate set (an argsort of every
+        # vertex: 0.13 s at 500k, asked for at four or five sizes per shape)
+        orders = shape._derived.setdefault("z_orders", {})
+        order = orders.get(key[1])
+        if order is None:
+            order = orders[key[1]] = _z_order(shape.V, c)
+            for old in list(orders)[: max(0, len(orders) - SAMPLES_KEPT)]:
+                orders.pop(old, None)
+        hit = _stratified(order, m)
         hit.setflags(write=False)
         for old in list(kept)[: max(0, len(kept) - SAMPLES_KEPT + 1)]:
             kept.pop(old, None)
@@ -374,6 +382,11 @@ def _subsample(V: np.ndarray, candidates: np.ndarray, m: int) -> np.ndarray:
         return candidates
     # stratified along a Morton (Z-order) curve of the positions: every j-th vertex in
     # that order, O(n log n) where farthest-point sampling of 20k points would be slow
+    return _stratified(_z_order(V, candidates), m)
+
+
+def _z_order(V: np.ndarray, candidates: np.ndarray) -> np.ndarray:
+    """``candidates`` in the order of a Morton (Z-order) curve of their positions."""
     P = V[candidates]
     lo = P.min(axis=0)
     span = float((P.max(axis=0) - lo).max()) or 1.0
@@ -382,7 +395,11 @@ def _subsample(V: np.ndarray, candidates: np.ndarray, m: int) -> np.ndarray:
     for bit in range(10):
         for axis in range(3):
             code |= ((q[:, axis] >> bit) & 1) << (3 * bit + axis)
-    order = candidates[np.argsort(code, kind="stable")]
+    return candidates[np.argsort(code, kind="stable")]  # type: ignore[no-any-return]
+
+
+def _stratified(order: np.ndarray, m: int) -> np.ndarray:
+    """Every ``(size / m)``-th entry of ``order``, ``m`` of them, sorted."""
     pick = np.linspace(0, order.size - 1, m).round().astype(np.int64)
     return np.sort(order[pick])
 
