@@ -86,7 +86,7 @@ from scipy.spatial import cKDTree
 from . import _threads, fmap
 from .propagation import Problem, pointwise
 from .refine import LastStep, OrientationTerm, _refine, _sample, read_rows
-from .shape import Shape, Spectrum, outward_normals
+from .shape import Shape, Spectrum, _per_spectrum, outward_normals
 
 __all__ = [
     "Candidate",
@@ -189,17 +189,6 @@ def orientation_term(pb: Problem, sign: int) -> OrientationTerm | None:
     Os = _shape_operators(pb.src, pb.ss, half) / norm
     Ot = _shape_operators(pb.tgt, pb.ts, half) / norm
     return OrientationTerm(Os, Ot, 1 if sign > 0 else -1)
-
-
-def _per_spectrum(shape: Shape, spectrum: Spectrum, key: str, build: Any) -> np.ndarray:
-    """``build()``, once per shape, ``key`` and spectrum (shape-only).
-
-    Built again when the shape's spectrum is another object than the one it was built on.
-    """
-    got = shape._derived.get(key)
-    if got is None or got[0] is not spectrum:
-        got = shape._derived[key] = (spectrum, build())
-    return got[1]  # type: ignore[no-any-return]
 
 
 def _shape_operators(shape: Shape, spectrum: Spectrum, k: int) -> np.ndarray:

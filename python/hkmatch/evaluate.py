@@ -132,13 +132,12 @@ def _core_graph(shape: Shape) -> Any:
 
     Shape-only: every distance query of a pair (the choice's distortions, the two-way
     check's judgement, the scoring) reads the same graph (0.3 s to build at 500k
-    vertices).  None when the core has no ``EdgeGraph``.
+    vertices).  Only asked for when the core is there (:func:`_core_pair_geodesic`).
     """
     if "core_edge_graph" not in shape._derived:
         from . import _core  # type: ignore[attr-defined]
 
-        make = getattr(_core, "EdgeGraph", None)
-        shape._derived["core_edge_graph"] = None if make is None else make(shape.V, shape.F)
+        shape._derived["core_edge_graph"] = _core.EdgeGraph(shape.V, shape.F)
     return shape._derived["core_edge_graph"]
 
 
@@ -213,14 +212,9 @@ def pair_geodesic(target: Any, a: Any, b: Any, *, threads: int | None = None) ->
         raise InputError(
             f"`a` and `b` must have the same length, got {a.shape[0]} and {b.shape[0]}"
         )
-    fast = _core_pair_geodesic()
-    if fast is not None and a.size:
+    if _core_pair_geodesic() is not None and a.size:
         a, b = np.ascontiguousarray(a), np.ascontiguousarray(b)
-        graph = _core_graph(shape)
-        if graph is not None:
-            d = graph.distances(a, b, threads=threads)
-        else:
-            d = fast(shape.V, shape.F, a, b, threads=threads)
+        d = _core_graph(shape).distances(a, b, threads=threads)
         return np.asarray(d, dtype=np.float64)
     return _pair_geodesic_scipy(shape, a, b)
 

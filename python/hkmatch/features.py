@@ -8,7 +8,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from .heat import default_times, hks
-from .shape import InputError, Shape, Spectrum, as_shape
+from .shape import InputError, Shape, Spectrum, _per_spectrum, as_shape
 
 __all__ = ["feature_time", "features", "two_ring"]
 
@@ -70,11 +70,7 @@ def features(
         raise InputError(f"`time` must be a positive finite number, got {time!r}")
     # shape-only: kept per shape, spectrum and time (a pair's run back and every pair
     # of a batch ask again; 0.6 s at 500k vertices)
-    key = f"features:{t!r}"
-    got = sh._derived.get(key)
-    if got is None or got[0] is not spec:
-        got = sh._derived[key] = (spec, _maxima(sh, hks(sh, [t], spec)[:, 0]))
-    ids = got[1]
+    ids = _per_spectrum(sh, spec, f"features:{t!r}", lambda: _maxima(sh, hks(sh, [t], spec)[:, 0]))
     if max_features is not None:
         ids = ids[: int(max_features)]
     return ids.copy()

@@ -365,15 +365,19 @@ def _sample(shape: Shape, candidates: np.ndarray, m: int) -> np.ndarray:
         orders = shape._derived.setdefault("z_orders", {})
         order = orders.get(key[1])
         if order is None:
-            order = orders[key[1]] = _z_order(shape.V, c)
-            for old in list(orders)[: max(0, len(orders) - SAMPLES_KEPT)]:
-                orders.pop(old, None)
+            order = _kept(orders, key[1], _z_order(shape.V, c))
         hit = _stratified(order, m)
         hit.setflags(write=False)
-        for old in list(kept)[: max(0, len(kept) - SAMPLES_KEPT + 1)]:
-            kept.pop(old, None)
-        kept[key] = hit
+        _kept(kept, key, hit)
     return hit  # type: ignore[no-any-return]
+
+
+def _kept(cache: dict[Any, Any], key: Any, value: Any) -> Any:
+    """``cache[key] = value``, the oldest entries dropped beyond :data:`SAMPLES_KEPT`."""
+    cache[key] = value
+    for old in list(cache)[: max(0, len(cache) - SAMPLES_KEPT)]:
+        cache.pop(old, None)
+    return value
 
 
 def _subsample(V: np.ndarray, candidates: np.ndarray, m: int) -> np.ndarray:

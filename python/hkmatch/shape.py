@@ -1207,6 +1207,17 @@ def as_shape(obj: Any, name: str = "shape", **kwargs: Any) -> Shape:
     )
 
 
+def _per_spectrum(shape: Shape, spectrum: Spectrum, key: str, build: Any) -> Any:
+    """``build()``, once per shape, ``key`` and spectrum (shape-only).
+
+    Built again when the shape's spectrum is another object than the one it was built on.
+    """
+    got = shape._derived.get(key)
+    if got is None or got[0] is not spectrum:
+        got = shape._derived[key] = (spectrum, build())
+    return got[1]
+
+
 def outward_normals(shape: Shape) -> np.ndarray:
     """Vertex normals oriented so that every component encloses a positive volume.
 
