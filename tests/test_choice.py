@@ -116,21 +116,23 @@ def test_curvature_error_is_the_area_integral():
     T = Shape(*bumpy_sphere([[1, 0, 0], [0, 0, 1]], [0.4, 0.3], subdivisions=4, width=0.5))
     sp_s = S.spectrum(40)
     image = _by_direction(S, T)
-    t = curvature_time(sp_s)
-    hs, ht = mean_curvature(S, t), mean_curvature(T, t)
+    # each shape smoothed for the time of its own spectrum
+    hs = mean_curvature(S, curvature_time(sp_s))
+    ht = mean_curvature(T, curvature_time(T.spectrum(40)))
+    assert curvature_time(sp_s) != curvature_time(T.spectrum(40))
     m = S.laplacian()[1].diagonal()
     w = m / m.sum()
     want = float(w @ np.abs(hs - ht[image]) / (w @ np.abs(hs - w @ hs)))
-    exact = CurvatureTest(S, T, sp_s)
+    exact = CurvatureTest(S, T, (sp_s, T.spectrum(40)))
     assert exact.points.size == S.n_vertices  # fewer vertices than CURVATURE_SAMPLES
     assert abs(exact.score(image) - want) < 1e-12 * want
     assert want > 0.1  # the bumps differ: a real error, not round-off
     # a quarter of the vertices, spread over the surface, estimate the same integral
-    quarter = CurvatureTest(S, T, sp_s, n_samples=S.n_vertices // 4)
+    quarter = CurvatureTest(S, T, (sp_s, T.spectrum(40)), n_samples=S.n_vertices // 4)
     assert quarter.points.size == S.n_vertices // 4
     assert abs(quarter.score(image) / want - 1) < 0.05
     # the right map of a shape onto itself has no error
-    assert CurvatureTest(S, S, sp_s).score(np.arange(S.n_vertices)) < 1e-12
+    assert CurvatureTest(S, S, (sp_s, sp_s)).score(np.arange(S.n_vertices)) < 1e-12
 
 
 def test_curvature_error_does_not_depend_on_the_resolution():
@@ -142,7 +144,9 @@ def test_curvature_error_does_not_depend_on_the_resolution():
         if sub:
             (Vs, Fs), (Vt, Ft) = trimesh.remesh.subdivide(Vs, Fs), trimesh.remesh.subdivide(Vt, Ft)
         S, T = Shape(Vs, Fs), Shape(Vt, Ft)
-        errors.append(CurvatureTest(S, T, S.spectrum(40)).score(_by_direction(S, T)))
+        errors.append(
+            CurvatureTest(S, T, (S.spectrum(40), T.spectrum(40))).score(_by_direction(S, T))
+        )
     # measured: 1.4 % apart
     assert abs(errors[1] / errors[0] - 1) < 0.05, errors
 
@@ -249,7 +253,7 @@ def _folded_pool(src, tgt, truth):
     initial, _ = folded_map(src.V, truth, 1)
     pb = Problem(src, tgt, K_FIGURE, 16, None)
     orient = OrientationTest(src, tgt)
-    curv = CurvatureTest(src, tgt, pb.ss)
+    curv = CurvatureTest(src, tgt, (pb.ss, pb.ts))
     need = np.union1d(orient.query, curv.points)
     pts = farthest_point_sampling(src, 256)
 
@@ -1040,7 +1044,7 @@ def _rescue_setup(monkeypatch, figure_pair, figure_source, figure_target):
         pb=pb,
         got=got,
         orient=orient,
-        curv=ch.CurvatureTest(figure_source, figure_target, pb.ss),
+        curv=ch.CurvatureTest(figure_source, figure_target, (pb.ss, pb.ts)),
         truth=truth,
         folded=folded_map(figure_source.V, truth, 1)[0],
         worse=np.where(np.arange(len(truth)) % 7 == 0, truth[::-1], truth),

@@ -333,3 +333,23 @@ def test_a_failed_match_back_keeps_the_forward_map_with_a_warning(monkeypatch, m
         m = hkmatch.match(source, target, k=K_FIGURE)
     assert np.array_equal(m.map, plain.map) and m.origin == plain.origin
     assert "two-way check" in m.timings and np.isnan(m.agreement)
+
+
+def test_each_shapes_curvature_is_smoothed_once_for_both_directions(monkeypatch, mirror_shape):
+    """The curvature test smooths each shape for the time of its own spectrum, so the
+    forward run, the run back and a second pair of the same shapes read the two
+    curvatures the first choice computed: one sparse solve per shape."""
+    import hkmatch.choice as ch
+
+    source, target, _ = _pair(mirror_shape, seed=13)
+    solved = []
+    real = ch._spd_solve
+    monkeypatch.setattr(
+        ch, "_spd_solve", lambda A, *a, **kw: solved.append(A.shape[0]) or real(A, *a, **kw)
+    )
+    hkmatch.match(source, target, k=K_FIGURE)
+    assert sorted(solved) == sorted([source.n_vertices, target.n_vertices])
+    hkmatch.match(target, source, k=K_FIGURE, two_way=False)
+    assert len(solved) == 2  # shape-only: nothing smoothed again
+    kept = [k for k in source._derived if k.startswith("mean_curvature_")]
+    assert kept == [f"mean_curvature_{ch.curvature_time(source.spectrum(K_FIGURE))!r}"]

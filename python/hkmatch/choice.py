@@ -445,18 +445,26 @@ class CurvatureTest:
     """Relative error of the mean curvature that a map carries over, as an area integral.
 
     ``∫ |H_s(x) − H_t(T(x))| dA / ∫ |H_s − mean H_s| dA`` over the source, with the
-    curvatures of :func:`mean_curvature` smoothed for :func:`curvature_time`, estimated
-    on ``points``: up to ``n_samples`` referenced source vertices spread over the
-    surface (every vertex when there are fewer), each weighted by its lumped area.
+    curvatures of :func:`mean_curvature` smoothed for :func:`curvature_time`, each
+    shape's for the time of its own spectrum (``spectra``: the source's and the
+    target's), estimated on ``points``: up to ``n_samples`` referenced source vertices
+    spread over the surface (every vertex when there are fewer), each weighted by its
+    lumped area.  A shape's smoothed curvature is then shape-only: the two directions
+    of a pair (the two-way check) and every pair of a batch that meets the shape again
+    read the one :func:`mean_curvature` kept on it.  Near-isometric shapes scaled to
+    area 1 have nearly the same ``λ_k``, so the two times nearly agree.
     """
 
     def __init__(
-        self, src: Shape, tgt: Shape, spectrum: Spectrum, n_samples: int = CURVATURE_SAMPLES
+        self,
+        src: Shape,
+        tgt: Shape,
+        spectra: tuple[Spectrum, Spectrum],
+        n_samples: int = CURVATURE_SAMPLES,
     ) -> None:
         self.points = _sample(src, np.flatnonzero(src.referenced), n_samples)
-        t = curvature_time(spectrum)
-        self.c_src = mean_curvature(src, t)[self.points]
-        self.c_tgt = mean_curvature(tgt, t)
+        self.c_src = mean_curvature(src, curvature_time(spectra[0]))[self.points]
+        self.c_tgt = mean_curvature(tgt, curvature_time(spectra[1]))
         w = src.laplacian()[1].diagonal()[self.points]
         total = float(w.sum())
         self.w = w / total if total > 0 else np.full(w.size, 1.0 / max(w.size, 1))
@@ -535,7 +543,7 @@ def evaluate_pool(
     the landmark-free candidate mirrored too) then holds the orientation-preserving
     maps as well, instead of leaving the choice to the best of the mirror images.
     """
-    curv = CurvatureTest(pb.src, pb.tgt, pb.ss)
+    curv = CurvatureTest(pb.src, pb.tgt, (pb.ss, pb.ts))
     # the vertices whose refined images are read: the two tests'
     need = np.union1d(orient.query, curv.points)
     t_desc = fmap.descriptor_times(pb.times)
@@ -1122,7 +1130,7 @@ def rescue(
     tries = ch.fallback if failed else ch.excluded + ch.overruled + ch.rival
     if not tries:
         return None
-    curv = CurvatureTest(pb.src, pb.tgt, pb.ss)  # the choice's (its curvatures are cached)
+    curv = CurvatureTest(pb.src, pb.tgt, (pb.ss, pb.ts))  # the choice's (its curvatures are cached)
     base = curv.score(winner_map)
     found: tuple[Candidate, np.ndarray, float] | None = None
     for c in tries:

@@ -166,7 +166,7 @@ def judge(
     ``forward`` (source → target) and ``backward`` (target → source) are the two
     runs' maps; ``orient`` is the forward orientation test, ``back_orient`` the
     backward one (built when not given) and ``spectra`` the two shapes' spectra (for
-    the curvature time).  Each map is read in both directions
+    their curvature times).  Each map is read in both directions
     (its inverse by :func:`inverse`) and scored by the product of its curvature
     errors' sum and its geodesic distortions' sum; the lower wins, unless its
     orientation (the lower of its two directions') is below :data:`ORIENTATION_BAR`
@@ -176,8 +176,8 @@ def judge(
         back_orient = OrientationTest(target, source)
     f_inv = inverse(source, target, forward)  # target -> source
     b_inv = inverse(target, source, backward)  # source -> target
-    c_st = CurvatureTest(source, target, spectra[0])
-    c_ts = CurvatureTest(target, source, spectra[1])
+    c_st = CurvatureTest(source, target, spectra)
+    c_ts = CurvatureTest(target, source, (spectra[1], spectra[0]))
     d_st = _distortions(source, target, [forward, b_inv], _distortion_points(orient))
     d_ts = _distortions(target, source, [f_inv, backward], _distortion_points(back_orient))
     curv = (c_st.score(forward) + c_ts.score(f_inv), c_st.score(b_inv) + c_ts.score(backward))
