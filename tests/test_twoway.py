@@ -9,11 +9,16 @@ from hkmatch import Shape
 from hkmatch.choice import OrientationTest
 from hkmatch.twoway import (
     AGREEMENT,
+    AGREEMENT_RADIUS,
     COARSE_AGREEMENT,
+    PART_FRACTION,
+    PART_RADIUS,
     agreement,
     coarse_agreement,
+    coarse_returns,
     inverse,
     judge,
+    returns,
 )
 from scipy.spatial import cKDTree
 
@@ -89,6 +94,46 @@ def test_coarse_agreement_reads_the_mapped_target_vertices_only(mirror_shape):
     lost[sampled[keep[:20]]] = -1
     assert coarse_agreement(target, sampled, lost) == 1.0 - 20 / 200
     assert coarse_agreement(target, np.full(target.n_vertices, -1), truth) == 0.0
+
+
+def _part_elsewhere(shape: Shape, back: np.ndarray, fraction: float) -> np.ndarray:
+    """``back`` (a map onto ``shape``) with the images in one end of ``shape`` (the
+    ``fraction`` of its vertices of largest x) moved to the vertex of least x."""
+    x = shape.V_normalized[:, 0]
+    end = x >= np.quantile(x, 1 - fraction)
+    out = back.copy()
+    out[end[np.maximum(back, 0)] & (back >= 0)] = int(np.argmin(x))
+    return out
+
+
+def test_returns_count_the_part_a_map_sends_elsewhere(mirror_shape):
+    """The second fraction of step 9's looks: of the vertices that come back, those
+    that land farther than PART_RADIUS, against the distances computed by hand."""
+    source, target, truth = _pair(mirror_shape)
+    back = inverse(source, target, truth)
+    assert returns(source, truth, back) == (1.0, 0.0)
+    assert coarse_returns(target, back, truth) == (1.0, 0.0)
+    moved = _part_elsewhere(source, back, 0.06)
+    V = source.V_normalized
+    d = np.linalg.norm(V - V[moved[truth]], axis=1)
+    agree, part = returns(source, truth, moved)
+    assert agree == np.mean(d <= AGREEMENT_RADIUS) == agreement(source, truth, moved)
+    assert part == np.mean(d > PART_RADIUS)
+    # most of the source comes back, and a part does not: 6 % of it, far away
+    assert agree >= AGREEMENT and part > PART_FRACTION and abs(part - 0.06) < 0.01
+    # the same from the target's side, on a sampled start map
+    keep = np.random.default_rng(0).choice(target.n_vertices, 300, replace=False)
+    sampled = np.full(target.n_vertices, -1)
+    sampled[keep] = moved[keep]
+    Vt = target.V_normalized
+    dt = np.linalg.norm(Vt[keep] - Vt[truth[sampled[keep]]], axis=1)
+    c_agree, c_part = coarse_returns(target, sampled, truth)
+    assert c_agree == np.mean(dt <= AGREEMENT_RADIUS) == coarse_agreement(target, sampled, truth)
+    assert c_part == np.mean(dt > PART_RADIUS) > PART_FRACTION
+    # an unmapped vertex counts in neither fraction
+    lost = back.copy()
+    lost[truth[:10]] = -1
+    assert returns(source, truth, lost) == (1.0 - 10 / source.n_vertices, 0.0)
 
 
 def test_judge_keeps_the_true_map_and_takes_it_from_either_side(mirror_shape):
@@ -277,6 +322,67 @@ def test_a_coarse_disagreement_refines_the_run_back_before_judging(monkeypatch, 
     plain = hkmatch.match(source, target, k=K_FIGURE, two_way=False)
     back = hkmatch.match(target, source, k=K_FIGURE, two_way=False)
     assert m.agreement == agreement(source, plain.map, back.map) >= AGREEMENT
+    assert np.array_equal(m.map, plain.map) and m.origin == plain.origin
+
+
+def test_a_part_sent_elsewhere_refines_the_run_back_though_most_comes_back(
+    monkeypatch, mirror_shape
+):
+    """A coarse map back that agrees on most of the target but sends one end of it
+    elsewhere is not taken for the forward answer: the run back is refined, and here
+    its refined map agrees, so the forward map stands unjudged."""
+    import hkmatch.matching as hm
+
+    source, target, truth = _pair(mirror_shape, seed=13)
+    looks = []
+    real_begin = hm._begin
+
+    def begin(src, *args):
+        run = real_begin(src, *args)
+        if src is not target:
+            return run
+        # the run back's start with one end of the target mapped elsewhere (its
+        # refinement still starts from the map it found)
+        start = _part_elsewhere(source, run.start, 0.06)
+        looks.append(coarse_returns(target, start, truth, run.read))
+        return hm._Run(start, run.read, run.finish)
+
+    monkeypatch.setattr(hm, "_begin", begin)
+    judged = []
+    monkeypatch.setattr(hm, "judge", lambda *a: judged.append(a) or None)
+    refined = _refined_sources(monkeypatch)
+    m = hkmatch.match(source, target, k=K_FIGURE)
+    ((agree, part),) = looks
+    assert agree >= COARSE_AGREEMENT and part > PART_FRACTION  # the part alone decided
+    assert refined == [source, target] and judged == []
+    plain = hkmatch.match(source, target, k=K_FIGURE, two_way=False)
+    assert np.array_equal(m.map, plain.map) and m.origin == plain.origin
+    assert m.agreement >= AGREEMENT
+
+
+def test_refined_maps_that_disagree_on_a_part_are_judged(monkeypatch, mirror_shape):
+    """The run back's refined map (here put in place by its rescue) sends one end of
+    the source elsewhere: more than AGREEMENT of the source comes back, but the part
+    that does not is judged, and the judgement keeps the true forward map."""
+    import hkmatch.matching as hm
+
+    source, target, truth = _pair(mirror_shape, seed=13)
+    plain = hkmatch.match(source, target, k=K_FIGURE, two_way=False)
+    part_back = _part_elsewhere(source, inverse(source, target, truth), 0.06)
+    real, judged = hm.rescue, []
+
+    def back_switches(pb, ch, orient, winner_map, refine):
+        if pb.src is target:
+            return ch.best, part_back.copy(), 1.5
+        return real(pb, ch, orient, winner_map, refine)
+
+    real_judge = hm.judge
+    monkeypatch.setattr(hm, "rescue", back_switches)
+    monkeypatch.setattr(hm, "judge", lambda *a: judged.append(a) or real_judge(*a))
+    m = hkmatch.match(source, target, k=K_FIGURE)
+    agree, part = returns(source, plain.map, part_back)
+    assert m.agreement == agree >= AGREEMENT and part > PART_FRACTION
+    assert len(judged) == 1 and np.array_equal(judged[0][3], part_back)
     assert np.array_equal(m.map, plain.map) and m.origin == plain.origin
 
 

@@ -46,11 +46,12 @@ from .shape import InputError, Shape, ShapeWarning, as_shape
 from .twoway import (
     AGREEMENT,
     COARSE_AGREEMENT,
+    PART_FRACTION,
     Verdict,
-    agreement,
-    coarse_agreement,
+    coarse_returns,
     inverse,
     judge,
+    returns,
 )
 
 __all__ = ["Match", "MatchOptions", "match", "symmetry"]
@@ -127,10 +128,14 @@ class Match:
         (:func:`hkmatch.twoway.coarse_agreement`, at least ``COARSE_AGREEMENT``,
         0.8); otherwise of the source under the forward map followed by the run
         back's refined one (:func:`hkmatch.twoway.agreement`).  At least
-        ``AGREEMENT`` (0.8): the two runs agreed and the map is the forward run's
-        (on the four benchmark sets: 0.80-1.00, median 0.96); below: they
-        disagreed, the map is the one the judgement preferred, and the pair
-        deserves a look (the judged pairs of those sets measured 0.48-0.79).
+        ``AGREEMENT`` (0.8): most of the shape agreed and, unless a part of it
+        came back from another limb (more than ``PART_FRACTION``, 2 %, returning
+        farther than ``PART_RADIUS``, 0.2 sqrt(area); then the two maps were
+        judged too), the map is the forward run's (on the four benchmark sets:
+        0.80-1.00, median 0.96); below: they disagreed, the map is the one the
+        judgement preferred, and the pair deserves a look (the judged pairs of
+        those sets measured 0.48-0.79; ``origin`` ``"reverse"`` when the run
+        back's map won).
         NaN when step 9 did
         not run (``two_way=False``, given landmarks, ``refine=False``, a
         self-match, or a run back that failed).
@@ -655,14 +660,16 @@ def _two_way_check(
     The pair is matched from the target back to the source (steps 1-7,
     :func:`_begin`, with that run's own :class:`OrientationTest`, which the judgement
     reads too).  First its coarse map, the start of its refinement, is compared with
-    ``forward`` on that refinement's samples (:func:`hkmatch.twoway.coarse_agreement`).
-    At ``COARSE_AGREEMENT`` or more the run back's winner is the forward run's answer,
+    ``forward`` on that refinement's samples (:func:`hkmatch.twoway.coarse_returns`).
+    At ``COARSE_AGREEMENT`` or more, with at most ``PART_FRACTION`` of the samples
+    returning from another part, the run back's winner is the forward run's answer,
     so ``forward`` read backwards stands for its refined map: the winner is not
     refined again (the larger part of the run back's cost), but step 8's rescue still
     refines the candidates that may take its place.  When none does, the runs agree
     (``back`` None).  Otherwise (a rescued candidate, or coarse maps that disagree)
-    the run back's refined map is compared (:func:`hkmatch.twoway.agreement`); below
-    ``AGREEMENT`` the two maps are judged (``verdict``).  A run back that fails gives
+    the run back's refined map is compared (:func:`hkmatch.twoway.returns`); below
+    ``AGREEMENT``, or with more than ``PART_FRACTION`` of the source returning from
+    another part, the two maps are judged (``verdict``).  A run back that fails gives
     (NaN, None, None) with a :class:`ShapeWarning` naming the error: it is a second
     opinion, so a pair the forward run matched keeps its map (the search can find no
     landmark set from one side of a mesh that it finds from the other, e.g. on a
@@ -683,15 +690,16 @@ def _two_way_check(
     if started is None:
         return float("nan"), None, None
     run, back_orient = started
-    coarse = coarse_agreement(tgt, run.start, forward, run.read)
-    stand_in = inverse(src, tgt, forward) if coarse >= COARSE_AGREEMENT else None
+    coarse, part = coarse_returns(tgt, run.start, forward, run.read)
+    agreed = coarse >= COARSE_AGREEMENT and part <= PART_FRACTION
+    stand_in = inverse(src, tgt, forward) if agreed else None
     back = _or_warn(lambda: run.finish(stand_in, distances=False), what, instead)
     if back is None:
         return float("nan"), None, None
     if stand_in is not None and np.array_equal(back.map, stand_in):
         return coarse, None, None  # no candidate took the stand-in winner's place
-    agree = agreement(src, forward, back.map)
-    if agree >= AGREEMENT:
+    agree, part = returns(src, forward, back.map)
+    if agree >= AGREEMENT and part <= PART_FRACTION:
         return agree, back, None
     return agree, back, judge(src, tgt, forward, back.map, orient, (pb.ss, pb.ts), back_orient)
 

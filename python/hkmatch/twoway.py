@@ -8,13 +8,18 @@ map where the forward run kept a part swap or a front/back-turned body, and the
 other way round.  The run back is a complete pipeline, looked at twice.  First
 its coarse map, the start of its refinement, on that refinement's samples
 (:func:`coarse_agreement`, from the target's side): when the forward map sends
-most of them back where they started, the run back's winner is the forward
-answer, so the forward map read backwards stands for its refined map and the
-winner is not refined again (about half the run back's cost); step 8's rescue
-still refines the candidates that might take its place, and when none does, the
-forward map stands.  Otherwise the run back's refined map, read forward, is
-compared with the forward map on the whole source (:func:`agreement`); when most
-of it comes back the forward map stands too.  When the two disagree, each
+most of them back where they started and none of its parts elsewhere, the run
+back's winner is the forward answer, so the forward map read backwards stands
+for its refined map and the winner is not refined again (about half the run
+back's cost); step 8's rescue still refines the candidates that might take its
+place, and when none does, the forward map stands.  Otherwise the run back's
+refined map, read forward, is compared with the forward map on the whole source
+(:func:`agreement`); when most of it comes back and no part of it lands
+elsewhere the forward map stands too.  A part is elsewhere when more than
+:data:`PART_FRACTION` of the points return farther than :data:`PART_RADIUS`
+(:func:`returns`, :func:`coarse_returns`): a hand, a foot or a leg that one of
+the two maps puts on another limb, however much of the rest agrees; the scatter
+of a coarse map stays within that radius.  When the two disagree, each
 answer is judged in both directions, by the measures that see what the other
 misses: the curvature error (:class:`hkmatch.choice.CurvatureTest`: a region
 turned front to back carries other curvature) and the geodesic distortion
@@ -47,11 +52,15 @@ __all__ = [
     "AGREEMENT",
     "AGREEMENT_RADIUS",
     "COARSE_AGREEMENT",
+    "PART_FRACTION",
+    "PART_RADIUS",
     "Verdict",
     "agreement",
     "coarse_agreement",
+    "coarse_returns",
     "inverse",
     "judge",
+    "returns",
 ]
 
 #: a source vertex comes back when the backward map of its forward image lies within
@@ -62,6 +71,21 @@ AGREEMENT_RADIUS = 0.05
 #: on the four sets: the 255 agreeing pairs 0.82-1.00, the 12 judged ones 0.48-0.79;
 #: SCAPE with holes, a forward map with a part swapped or turned 0.35-0.36)
 AGREEMENT = 0.8
+#: ... and at most this fraction of it returns farther than ``PART_RADIUS``: a map
+#: back that sends a part of the body elsewhere (a hand is about 2 % of a body's
+#: area) disagrees however much of the rest comes back (both looks of step 9: the
+#: coarse one and the refined one).  Measured on the four sets' saved refined maps:
+#: the agreeing pairs' fraction beyond 0.2 has median 0, 90th percentile 0.002 and
+#: 95th 0.015; at 0.02 the bench judges 4 more tosca_r pairs and 1 TOSCA pair
+#: (three legs and a tail put right, TOSCA cat1 -> cat10 0.048 -> 0.035; one judged
+#: wrongly, tosca_r horse14 -> horse7 0.022 -> 0.086), SCAPE and faust_r unchanged;
+#: remeshed SCAPE mesh067 -> mesh001 (agreement 0.87, 8.8 % of the coarse samples
+#: returning farther than 0.2) 0.081 -> 0.026
+PART_FRACTION = 0.02
+#: a return this many sqrt(area) away lands on another part (four times
+#: ``AGREEMENT_RADIUS``: about a forearm's length on a body, beyond the scatter of
+#: a coarse map's images)
+PART_RADIUS = 0.2
 #: the run back's winner is not refined when at least this fraction of its
 #: refinement's samples comes back under its coarse map and the forward map
 #: (:func:`coarse_agreement`, the same radius).  Measured on the four sets (267
@@ -80,7 +104,16 @@ def agreement(source: Shape, forward: np.ndarray, backward: np.ndarray) -> float
     unmapped, which never returns); returned means within :data:`AGREEMENT_RADIUS`
     sqrt(area) in space, on the area-normalised source.
     """
-    return _returned(source, np.flatnonzero(source.referenced), forward, backward)
+    return returns(source, forward, backward)[0]
+
+
+def returns(source: Shape, forward: np.ndarray, backward: np.ndarray) -> tuple[float, float]:
+    """(:func:`agreement`, the fraction of the source sent to another part).
+
+    The part: the referenced source vertices that ``backward ∘ forward`` sends
+    farther than :data:`PART_RADIUS`.  Unmapped vertices count in neither.
+    """
+    return _returns(source, np.flatnonzero(source.referenced), forward, backward)
 
 
 def coarse_agreement(
@@ -97,25 +130,40 @@ def coarse_agreement(
     which never returns).  Returned means within :data:`AGREEMENT_RADIUS`
     sqrt(area) in space, on the area-normalised target.  0 without a point.
     """
+    return coarse_returns(target, backward, forward, points)[0]
+
+
+def coarse_returns(
+    target: Shape, backward: np.ndarray, forward: np.ndarray, points: np.ndarray | None = None
+) -> tuple[float, float]:
+    """(:func:`coarse_agreement`, the fraction of the points sent to another part).
+
+    The part: the points that ``forward ∘ backward`` sends farther than
+    :data:`PART_RADIUS` (unmapped: neither).
+    """
     y = np.flatnonzero(backward >= 0) if points is None else np.asarray(points, dtype=np.int64)
-    return _returned(target, y[backward[y] >= 0], backward, forward)
+    return _returns(target, y[backward[y] >= 0], backward, forward)
 
 
-def _returned(shape: Shape, x: np.ndarray, there: np.ndarray, back: np.ndarray) -> float:
-    """Fraction of ``shape``'s vertices ``x`` that ``back ∘ there`` returns (0 without one).
+def _returns(
+    shape: Shape, x: np.ndarray, there: np.ndarray, back: np.ndarray
+) -> tuple[float, float]:
+    """Fractions of ``shape``'s vertices ``x`` that ``back ∘ there`` returns and moves far.
 
     Returned: both maps defined (-1 never returns) and the end within
-    :data:`AGREEMENT_RADIUS` of the start on the area-normalised ``shape``.
+    :data:`AGREEMENT_RADIUS` of the start on the area-normalised ``shape``; another
+    part: both defined and the end farther than :data:`PART_RADIUS`.
     """
     if x.size == 0:
-        return 0.0
+        return 0.0, 0.0
     y = there[x]
     end = np.where(y >= 0, back[np.maximum(y, 0)], -1)
     ok = end >= 0
     V = shape.V_normalized
-    d = np.full(x.size, np.inf)
+    d = np.full(x.size, np.nan)
     d[ok] = np.linalg.norm(V[x[ok]] - V[end[ok]], axis=1)
-    return float(np.mean(d <= AGREEMENT_RADIUS))
+    # NaN (unmapped) compares False: in neither
+    return float(np.mean(d <= AGREEMENT_RADIUS)), float(np.mean(d > PART_RADIUS))
 
 
 def inverse(source: Shape, target: Shape, image: np.ndarray) -> np.ndarray:
