@@ -105,7 +105,7 @@ def test_run_benchmark_writes_results_summary_and_curve(tmp_path):
     r0 = got[0]
     for key in (
         "source target dataset n_points mean median frac_below sym_mean flipped landmarks "
-        "energy runner_up_ratio orientation agreement timings seconds"
+        "energy runner_up_ratio orientation agreement judged timings seconds"
     ).split():
         assert key in r0
     assert r0["agreement"] is None  # the stand-in has no two-way check

@@ -118,7 +118,7 @@ def test_match_npy_and_json(meshes, tmp_path, capsys):
     assert r["energy"] >= 0
     assert r["runner_up_ratio"] is None or r["runner_up_ratio"] >= 1
     # the two runs of step 9 agree on this exact copy
-    assert 0.8 <= r["agreement"] <= 1
+    assert 0.8 <= r["agreement"] <= 1 and r["judged"] is False
     assert r["params"]["k"] == int(K_CLI) and r["params"]["n_times"] == 8
     assert "total" in r["timings"]
     assert r["versions"]["hkmatch"] == hkmatch.__version__

@@ -202,7 +202,7 @@ def test_match_takes_the_run_back_when_the_forward_map_went_wrong(monkeypatch, m
     monkeypatch.setattr(hm, "rescue", forward_goes_wrong)
     m = hkmatch.match(source, target, k=K_FIGURE)
     assert calls == [source, target]  # both runs, forward first
-    assert m.origin == "reverse"
+    assert m.origin == "reverse" and m.judged
     # the two runs disagreed: the turned map's vertices do not come back
     assert 0 <= m.agreement < AGREEMENT
     assert np.mean(m.map == truth) > 0.95
@@ -220,7 +220,7 @@ def test_match_takes_the_run_back_when_the_forward_map_went_wrong(monkeypatch, m
     assert calls == [source]  # no run back
     assert np.array_equal(m.map, wrong) and m.origin == "landmarks"
     assert "two-way check" not in m.timings and m.params["two_way"] is False
-    assert np.isnan(m.agreement)
+    assert np.isnan(m.agreement) and not m.judged
 
 
 def _refined_sources(monkeypatch):
@@ -271,8 +271,8 @@ def test_two_runs_that_agree_leave_the_forward_map(monkeypatch, mirror_shape):
     assert np.isfinite(m.distance[source.referenced]).all()
     # what was measured, and the same as the function on the two maps
     assert m.agreement == coarse_agreement(target, starts[1][1], plain.map, starts[1][2])
-    assert m.agreement >= COARSE_AGREEMENT
-    assert np.isnan(plain.agreement)
+    assert m.agreement >= COARSE_AGREEMENT and not m.judged
+    assert np.isnan(plain.agreement) and not plain.judged
     assert np.mean(m.map == truth) > 0.95
 
 
@@ -303,7 +303,7 @@ def test_a_rescue_in_the_run_back_is_still_judged(monkeypatch, mirror_shape):
     assert len(seen) == 1 and np.array_equal(seen[0], inverse(source, target, plain.map))
     assert len(judged) == 1 and np.array_equal(judged[0][3], turned_back)
     assert m.agreement == agreement(source, plain.map, turned_back) < AGREEMENT
-    assert np.array_equal(m.map, plain.map) and m.origin == plain.origin
+    assert np.array_equal(m.map, plain.map) and m.origin == plain.origin and m.judged
 
 
 def test_a_coarse_disagreement_refines_the_run_back_before_judging(monkeypatch, mirror_shape):
@@ -357,7 +357,7 @@ def test_a_part_sent_elsewhere_refines_the_run_back_though_most_comes_back(
     assert refined == [source, target] and judged == []
     plain = hkmatch.match(source, target, k=K_FIGURE, two_way=False)
     assert np.array_equal(m.map, plain.map) and m.origin == plain.origin
-    assert m.agreement >= AGREEMENT
+    assert m.agreement >= AGREEMENT and not m.judged
 
 
 def test_refined_maps_that_disagree_on_a_part_are_judged(monkeypatch, mirror_shape):
@@ -384,6 +384,7 @@ def test_refined_maps_that_disagree_on_a_part_are_judged(monkeypatch, mirror_sha
     assert m.agreement == agree >= AGREEMENT and part > PART_FRACTION
     assert len(judged) == 1 and np.array_equal(judged[0][3], part_back)
     assert np.array_equal(m.map, plain.map) and m.origin == plain.origin
+    assert m.judged  # told apart from a pair whose runs agreed at this agreement
 
 
 def test_symmetry_and_given_landmarks_make_no_run_back(mirror_shape):

@@ -361,6 +361,7 @@ def _pair_task(job: dict[str, Any]) -> dict[str, Any]:
                 "runner_up_ratio": _store.num(getattr(m, "runner_up_ratio", None)),
                 "orientation": _store.num(getattr(m, "orientation", None)),
                 "agreement": _store.num(getattr(m, "agreement", None)),
+                "judged": bool(getattr(m, "judged", False)),
                 "timings": timings,
                 "seconds": time.perf_counter() - t0,
                 "params": _store.jsonable(dict(getattr(m, "params", {}) or {})),

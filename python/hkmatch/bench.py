@@ -464,7 +464,8 @@ def _summary_md(rows: list[dict[str, Any]], ref_rows: list[dict[str, Any]] | Non
                 f"{_fmt(r.get('median'))} | {_fmt(fb)} | {_fmt(r.get('sym_mean'))} | "
                 f"{'yes' if r.get('flipped') else 'no'} | {_fmt(r.get('runner_up_ratio'))} | "
                 f"{_fmt(r.get('orientation'), 2)} | {r.get('origin', '')} | "
-                f"{_fmt(r.get('agreement'), 2)} | {_fmt(r.get('seconds'), 1)} |"
+                f"{_fmt(r.get('agreement'), 2)}{' judged' if r.get('judged') else ''} | "
+                f"{_fmt(r.get('seconds'), 1)} |"
             )
         lines.append("")
     return "\n".join(lines)

@@ -168,6 +168,7 @@ def _report(m: Any, args: argparse.Namespace, extra: dict[str, Any]) -> dict[str
         "runner_up_ratio": None if not np.isfinite(m.runner_up_ratio) else m.runner_up_ratio,
         "orientation": None if not np.isfinite(m.orientation) else m.orientation,
         "agreement": None if not np.isfinite(m.agreement) else m.agreement,
+        "judged": bool(m.judged),
         "timings": m.timings,
         "params": m.params,
         "times": m.times.tolist(),
@@ -272,6 +273,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     )
     print(f"  landmarks            {m.landmarks.tolist()}   (from {m.origin})")
     agree = f"{m.agreement:.2f}" if np.isfinite(m.agreement) else "n/a"
+    agree += " (judged)" if m.judged else ""
     print(
         f"  runner-up ratio      {m.runner_up_ratio:.3f}   orientation {m.orientation:+.2f}   "
         f"two-way agreement {agree}"

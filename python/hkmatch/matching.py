@@ -139,6 +139,12 @@ class Match:
         NaN when step 9 did
         not run (``two_way=False``, given landmarks, ``refine=False``, a
         self-match, or a run back that failed).
+    judged : bool
+        Whether step 9 judged the pair: its two runs disagreed (``agreement``
+        below ``AGREEMENT``, or a part coming back from another limb at any
+        agreement), so the map is the judgement's pick between two answers (the
+        forward run's, or the run back's with ``origin`` ``"reverse"``) and the
+        pair deserves a look.  False when the runs agreed or step 9 did not run.
     """
 
     map: np.ndarray
@@ -154,6 +160,7 @@ class Match:
     params: dict = field(default_factory=dict)
     origin: str = "landmarks"
     agreement: float = float("nan")
+    judged: bool = False
 
     def __repr__(self) -> str:
         lm = ", ".join(f"({p}, {q})" for p, q in self.landmarks.tolist())
@@ -530,6 +537,7 @@ def _begin(
     origin = "landmarks" if auto else "given"
     sample = None
     agree = float("nan")
+    judged = False
     if lm_user is None:
         found = search(
             pb,
@@ -582,7 +590,7 @@ def _begin(
                 )
 
     def finish(refined: np.ndarray | None = None, distances: bool = True) -> Match:
-        nonlocal full_map, chosen, energy, origin, sample, ratio, agree
+        nonlocal full_map, chosen, energy, origin, sample, ratio, agree, judged
         if opt.refine:
             with prog.stage("refinement"):
                 trusted = ch.best.trusted if lm_user is None else None
@@ -608,6 +616,7 @@ def _begin(
             if _two_way(opt, auto, src, tgt):
                 with prog.stage("two-way check"):
                     agree, back, v = _two_way_check(pb, opt, orient, full_map)
+                judged = v is not None
                 if back is not None and v is not None and v.backward:
                     # the backward run's refined map read forward (refined forward
                     # again from there, without that run's orientation term, it came
@@ -640,6 +649,7 @@ def _begin(
             params=opt.params(len(pb.times), not auto),
             origin=origin,
             agreement=agree,
+            judged=judged,
         )
 
     return _Run(full_map, _read_rows(pb, opt) if opt.refine else pb.s_ids, finish)
