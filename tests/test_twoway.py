@@ -14,6 +14,7 @@ from hkmatch.twoway import (
     PART_FRACTION,
     PART_RADIUS,
     agreement,
+    agrees,
     coarse_agreement,
     coarse_returns,
     inverse,
@@ -121,6 +122,7 @@ def test_returns_count_the_part_a_map_sends_elsewhere(mirror_shape):
     assert part == np.mean(d > PART_RADIUS)
     # most of the source comes back, and a part does not: 6 % of it, far away
     assert agree >= AGREEMENT and part > PART_FRACTION and abs(part - 0.06) < 0.01
+    assert not agrees((agree, part), AGREEMENT) and agrees(returns(source, truth, back), AGREEMENT)
     # the same from the target's side, on a sampled start map
     keep = np.random.default_rng(0).choice(target.n_vertices, 300, replace=False)
     sampled = np.full(target.n_vertices, -1)

@@ -46,8 +46,8 @@ from .shape import InputError, Shape, ShapeWarning, as_shape
 from .twoway import (
     AGREEMENT,
     COARSE_AGREEMENT,
-    PART_FRACTION,
     Verdict,
+    agrees,
     coarse_returns,
     inverse,
     judge,
@@ -700,18 +700,17 @@ def _two_way_check(
     if started is None:
         return float("nan"), None, None
     run, back_orient = started
-    coarse, part = coarse_returns(tgt, run.start, forward, run.read)
-    agreed = coarse >= COARSE_AGREEMENT and part <= PART_FRACTION
-    stand_in = inverse(src, tgt, forward) if agreed else None
+    coarse = coarse_returns(tgt, run.start, forward, run.read)
+    stand_in = inverse(src, tgt, forward) if agrees(coarse, COARSE_AGREEMENT) else None
     back = _or_warn(lambda: run.finish(stand_in, distances=False), what, instead)
     if back is None:
         return float("nan"), None, None
     if stand_in is not None and np.array_equal(back.map, stand_in):
-        return coarse, None, None  # no candidate took the stand-in winner's place
-    agree, part = returns(src, forward, back.map)
-    if agree >= AGREEMENT and part <= PART_FRACTION:
-        return agree, back, None
-    return agree, back, judge(src, tgt, forward, back.map, orient, (pb.ss, pb.ts), back_orient)
+        return coarse[0], None, None  # no candidate took the stand-in winner's place
+    refined = returns(src, forward, back.map)
+    if agrees(refined, AGREEMENT):
+        return refined[0], back, None
+    return refined[0], back, judge(src, tgt, forward, back.map, orient, (pb.ss, pb.ts), back_orient)
 
 
 def _or_warn(run: Callable[[], _T], what: str, instead: str) -> _T | None:

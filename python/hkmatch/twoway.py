@@ -55,6 +55,7 @@ __all__ = [
     "PART_FRACTION",
     "PART_RADIUS",
     "Verdict",
+    "agrees",
     "agreement",
     "coarse_agreement",
     "coarse_returns",
@@ -114,6 +115,16 @@ def returns(source: Shape, forward: np.ndarray, backward: np.ndarray) -> tuple[f
     farther than :data:`PART_RADIUS`.  Unmapped vertices count in neither.
     """
     return _returns(source, np.flatnonzero(source.referenced), forward, backward)
+
+
+def agrees(returned: tuple[float, float], bar: float) -> bool:
+    """Whether two maps agree, by their fractions ``returned``.
+
+    ``returned`` is what :func:`returns` or :func:`coarse_returns` gives: at least
+    ``bar`` of the points come back and at most :data:`PART_FRACTION` return from
+    another part.
+    """
+    return returned[0] >= bar and returned[1] <= PART_FRACTION
 
 
 def coarse_agreement(
