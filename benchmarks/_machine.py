@@ -36,6 +36,23 @@ def timed_match(source, target):
     return m, time.perf_counter() - t0
 
 
+def shape_loader(b):
+    """``load(name)``: the benchmark ``b``'s mesh ``name`` as a Shape, loaded once and
+    kept (its warnings silenced), for the scripts that meet a shape in several pairs."""
+    from hkmatch.shape import Shape
+
+    kept: dict = {}
+
+    def load(name: str):
+        if name not in kept:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                kept[name] = Shape.load(b.mesh_path(name))
+        return kept[name]
+
+    return load
+
+
 #: two maps of one pair (as given and changed: subdivided, renumbered) agree when their
 #: mean errors are within this (issue 6's bar)
 BAR = 0.02

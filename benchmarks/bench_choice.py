@@ -34,7 +34,6 @@ import argparse
 import os
 import sys
 import time
-import warnings
 from pathlib import Path
 from typing import Any
 
@@ -45,7 +44,7 @@ from hkmatch.evaluate import score
 from hkmatch.shape import Shape
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _machine import add_pair_options, cpu_model, selected_pairs  # noqa: E402
+from _machine import add_pair_options, cpu_model, selected_pairs, shape_loader  # noqa: E402
 from bench_subdivision import subdivided  # noqa: E402
 
 #: the choice lost a pair when its map is this much worse than the pool's best
@@ -119,14 +118,13 @@ def main() -> None:
     ap.add_argument("--subdivide", action="store_true", help="both meshes subdivided once")
     a = ap.parse_args()
     b, pairs = selected_pairs(ap, a)
+    load = shape_loader(b)
     shapes: dict[str, tuple[Shape, int]] = {}
 
     def get(name: str) -> tuple[Shape, int]:
         """The shape matched, and the vertex count of the mesh as given."""
         if name not in shapes:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                sh = Shape.load(b.mesh_path(name))
+            sh = load(name)
             n = sh.n_vertices
             shapes[name] = (subdivided(sh, True, seed=len(shapes)) if a.subdivide else sh, n)
         return shapes[name]

@@ -35,7 +35,13 @@ from hkmatch.evaluate import score
 from hkmatch.shape import Shape
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _machine import add_pair_options, cpu_model, selected_pairs, timed_match  # noqa: E402
+from _machine import (  # noqa: E402
+    add_pair_options,
+    cpu_model,
+    selected_pairs,
+    shape_loader,
+    timed_match,
+)
 
 #: evaluated points per pair
 POINTS = 1024
@@ -65,14 +71,7 @@ def main() -> None:
     )
     a = ap.parse_args()
     b, pairs = selected_pairs(ap, a)
-    whole: dict[str, Shape] = {}
-
-    def get(name: str) -> Shape:
-        if name not in whole:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                whole[name] = Shape.load(b.mesh_path(name))
-        return whole[name]
+    get = shape_loader(b)
 
     print(f"# {a.dataset}: {a.holes} holes of radius {a.radius} sqrt(area) in each shape")
     print(f"\n{os.cpu_count()} cores, {cpu_model()}, hkmatch {hkmatch.__version__}")

@@ -44,6 +44,7 @@ from _machine import (  # noqa: E402
     agreement_line,
     cpu_model,
     selected_pairs,  # noqa: E402
+    shape_loader,
     timed_match,
 )
 
@@ -111,16 +112,13 @@ def main() -> None:
     )
     a = ap.parse_args()
     b, pairs = selected_pairs(ap, a)
-    whole: dict[str, Shape] = {}
+    load = shape_loader(b)
     small: dict[str, Shape] = {}
 
     def get(name: str) -> tuple[Shape, Shape]:
-        if name not in whole:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                whole[name] = Shape.load(b.mesh_path(name))
-            small[name] = remeshed(whole[name], a.vertices)
-        return whole[name], small[name]
+        if name not in small:
+            small[name] = remeshed(load(name), a.vertices)
+        return load(name), small[name]
 
     print(f"# {a.dataset}: both meshes decimated independently to about {a.vertices} vertices")
     print(f"\n{os.cpu_count()} cores, {cpu_model()}, hkmatch {hkmatch.__version__}")

@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import warnings
 from pathlib import Path
 
 import hkmatch
@@ -31,7 +30,14 @@ from hkmatch.evaluate import score
 from hkmatch.shape import Shape
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _machine import add_pair_options, agreement_line, cpu_model, selected_pairs, timed_match  # noqa: E402
+from _machine import (  # noqa: E402
+    add_pair_options,
+    agreement_line,
+    cpu_model,
+    selected_pairs,
+    shape_loader,
+    timed_match,
+)
 
 
 def subdivided(shape: Shape, shuffle: bool, seed: int) -> Shape:
@@ -53,16 +59,13 @@ def main() -> None:
     ap.add_argument("--shuffle", action="store_true", help="permute the new vertices")
     a = ap.parse_args()
     b, pairs = selected_pairs(ap, a)
-    coarse: dict[str, Shape] = {}
+    load = shape_loader(b)
     fine: dict[str, Shape] = {}
 
     def get(name: str) -> tuple[Shape, Shape]:
-        if name not in coarse:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                coarse[name] = Shape.load(b.mesh_path(name))
-            fine[name] = subdivided(coarse[name], a.shuffle, seed=len(fine))
-        return coarse[name], fine[name]
+        if name not in fine:
+            fine[name] = subdivided(load(name), a.shuffle, seed=len(fine))
+        return load(name), fine[name]
 
     print(f"# {a.dataset}: mesh vs 4x subdivision{' (new vertices shuffled)' if a.shuffle else ''}")
     print(f"\n{os.cpu_count()} cores, {cpu_model()}, hkmatch {hkmatch.__version__}")
